@@ -1,0 +1,21 @@
+# One executable per test file, so a test file that does not build only takes itself down.
+file(GLOB CELLALIGN_UNIT_TESTS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/unit/test_*.cpp)
+include(GoogleTest)
+foreach(test_source ${CELLALIGN_UNIT_TESTS})
+  get_filename_component(test_name ${test_source} NAME_WE)
+  add_executable(${test_name} ${test_source})
+  target_link_libraries(${test_name} PRIVATE cellalign_core cellalign_sim GTest::gtest GTest::gmock
+    GTest::gtest_main Ceres::ceres opencv_core opencv_imgproc opencv_calib3d cellalign_warnings)
+  target_compile_definitions(${test_name} PRIVATE
+    CELLALIGN_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data"
+    CELLALIGN_CLI="$<TARGET_FILE:cellalign>")
+  gtest_discover_tests(${test_name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600)
+endforeach()
+
+file(GLOB CELLALIGN_BENCHES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/bench/*.cpp)
+foreach(bench_source ${CELLALIGN_BENCHES})
+  get_filename_component(bench_name ${bench_source} NAME_WE)
+  add_executable(${bench_name} ${bench_source})
+  target_link_libraries(${bench_name} PRIVATE cellalign_core cellalign_sim benchmark::benchmark
+    cellalign_warnings)
+endforeach()
