@@ -1,0 +1,1 @@
+#include "cellalign/simulation.hpp"
