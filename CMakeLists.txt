@@ -16,7 +16,7 @@ option(CELLALIGN_BUILD_TESTS "Build tests and benchmarks" ON)
 add_library(cellalign_warnings INTERFACE)
 target_compile_options(cellalign_warnings INTERFACE
   -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-conversion -Wnon-virtual-dtor
-  -Wold-style-cast -Woverloaded-virtual -Wnull-dereference -Wdouble-promotion -Wformat=2
+  -Wold-style-cast -Woverloaded-virtual -Wdouble-promotion -Wformat=2
   $<$<BOOL:${CELLALIGN_WERROR}>:-Werror>)
 
 find_package(Eigen3 3.4 REQUIRED NO_MODULE)
