@@ -1,9 +1,22 @@
-// cellalign: the command-line tool.
-#include <CLI/CLI.hpp>
+// cellalign: the command-line tool (solve, simulate, ...).
+#include "commands.hpp"
+#include "files.hpp"
+
+#include <spdlog/spdlog.h>
 
 int main(int argc, char** argv) {
-  CLI::App app{"cellalign: robot-to-workpiece alignment from single-point images"};
+  CLI::App app{"cellalign: robot-to-workpiece alignment from single-point camera images"};
+  app.set_version_flag("--version", std::string("cellalign ") + CELLALIGN_VERSION);
   app.require_subcommand(1);
-  CLI11_PARSE(app, argc, argv);
-  return 0;
+  app.footer("Exit codes: 0 ok, 1 no trustworthy solution, 2 bad input or usage.");
+  int exit_code = cellalign::cli::kExitOk;
+  cellalign::cli::add_solve_command(app, exit_code);
+  cellalign::cli::add_simulate_command(app, exit_code);
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    const int rc = app.exit(e);
+    return rc == 0 ? 0 : cellalign::cli::kExitBadInput;
+  }
+  return exit_code;
 }

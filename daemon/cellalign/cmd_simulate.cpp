@@ -1,0 +1,103 @@
+#include "commands.hpp"
+#include "files.hpp"
+
+#include "cellalign/simulation.hpp"
+
+#include <filesystem>
+#include <iostream>
+
+namespace cellalign::cli {
+namespace {
+
+struct SimulateArgs {
+  std::string out;
+  std::string geometry;
+  int images_per_point = 1;
+  std::string noise = "0.1,0.1,0.02";
+  std::vector<std::string> outliers;
+  std::uint64_t seed = 1;
+  double pose_variation_deg = 6.0;
+};
+
+OutlierSpec parse_outlier(const std::string& text) {
+  OutlierSpec o;
+  if (text == "swap") {
+    o.kind = OutlierSpec::Kind::label_swap;
+    return o;
+  }
+  if (text.rfind("offset:", 0) == 0) {
+    try {
+      std::size_t used = 0;
+      o.offset_px = std::stod(text.substr(7), &used);
+      if (used == text.size() - 7 && o.offset_px > 0 && std::isfinite(o.offset_px)) return o;
+    } catch (const std::exception&) {
+    }
+  }
+  throw CLI::ValidationError("--outlier", "expected 'swap' or 'offset:PX' (e.g. offset:30), got '" + text + "'");
+}
+
+int run_simulate(const SimulateArgs& a) {
+  CellGeometry geometry = paper_cell_geometry();
+  SimulationOptions options;
+  try {
+    if (!a.geometry.empty()) geometry = parse_cell_geometry(nlohmann::json::parse(read_file_bounded(a.geometry)));
+    const NoiseModel n = parse_noise(a.noise);
+    options.pixel_sigma_px = n.pixel_sigma_px;
+    options.robot_position_sigma_mm = n.robot_position_sigma_mm;
+    options.robot_orientation_sigma_deg = n.robot_orientation_sigma_deg;
+    for (const std::string& o : a.outliers) options.outliers.push_back(parse_outlier(o));
+  } catch (const std::exception& e) {
+    std::cerr << "cellalign simulate: " << (a.geometry.empty() ? "" : a.geometry + ": ") << e.what() << "\n";
+    return kExitBadInput;
+  }
+  options.images_per_point = a.images_per_point;
+  options.seed = a.seed;
+  options.pose_variation_deg = a.pose_variation_deg;
+  try {
+    const SimulatedCell cell = simulate_cell(geometry, options);
+    std::filesystem::create_directories(a.out);
+    nlohmann::json session = session_to_json(cell.session);
+    session["simulation"] = {{"seed", a.seed},
+                             {"noise", {{"pixel_sigma_px", options.pixel_sigma_px},
+                                        {"robot_position_sigma_mm", options.robot_position_sigma_mm},
+                                        {"robot_orientation_sigma_deg", options.robot_orientation_sigma_deg}}},
+                             {"images_per_point", a.images_per_point},
+                             {"outliers", a.outliers}};
+    const std::filesystem::path dir(a.out);
+    write_file_atomic(dir / "session.json", session.dump(2) + "\n");
+    write_file_atomic(dir / "truth.json", simulation_truth_to_json(cell).dump(2) + "\n");
+    std::cout << "simulated " << cell.session.observations.size() << " observations of "
+              << cell.session.points.size() << " points: " << (dir / "session.json").string() << ", "
+              << (dir / "truth.json").string() << "\n";
+  } catch (const std::exception& e) {
+    std::cerr << "cellalign simulate: " << e.what() << "\n";
+    return kExitBadInput;
+  }
+  return kExitOk;
+}
+
+}  // namespace
+
+void add_simulate_command(CLI::App& app, int& exit_code) {
+  auto args = std::make_shared<SimulateArgs>();
+  CLI::App* cmd = app.add_subcommand("simulate", "Write a session and its ground truth for a simulated cell");
+  cmd->add_option("--out", args->out, "output directory (session.json, truth.json)")->required();
+  cmd->add_option("--geometry", args->geometry,
+                  "cell geometry JSON (camera, hand_eye, locating_points, base_from_workpiece, nominal_flange_poses); "
+                  "default: the paper's cell");
+  cmd->add_option("--images-per-point", args->images_per_point, "images of each locating point")
+      ->check(CLI::Range(1, 1000))
+      ->capture_default_str();
+  cmd->add_option("--noise", args->noise, "px,mm,deg: pixel sigma, robot position and orientation sigma per axis")
+      ->capture_default_str();
+  cmd->add_option("--outlier", args->outliers, "add a gross error: 'swap' (point label) or 'offset:PX' (repeatable)");
+  cmd->add_option("--seed", args->seed, "random seed")->capture_default_str();
+  cmd->add_option("--pose-variation", args->pose_variation_deg, "tilt of extra images from the nominal pose, deg")
+      ->capture_default_str();
+  cmd->footer(
+      "Example:\n  cellalign simulate --out /tmp/cell --images-per-point 4 --outlier swap --seed 7\n"
+      "  cellalign solve /tmp/cell/session.json --truth /tmp/cell/truth.json");
+  cmd->callback([args, &exit_code] { exit_code = run_simulate(*args); });
+}
+
+}  // namespace cellalign::cli

@@ -1,0 +1,193 @@
+#include "commands.hpp"
+#include "files.hpp"
+
+#include "cellalign/session.hpp"
+
+#include <cstdio>
+#include <iostream>
+#include <sstream>
+
+namespace cellalign::cli {
+
+NoiseModel parse_noise(const std::string& text) {
+  NoiseModel n;
+  double v[3];
+  char tail = 0;
+  if (std::sscanf(text.c_str(), "%lf,%lf,%lf%c", &v[0], &v[1], &v[2], &tail) != 3 || !(v[0] > 0) || !(v[1] >= 0) ||
+      !(v[2] >= 0))
+    throw CLI::ValidationError("--noise", "expected px,mm,deg (e.g. 0.1,0.1,0.02), pixel sigma > 0, got '" + text + "'");
+  n.pixel_sigma_px = v[0];
+  n.robot_position_sigma_mm = v[1];
+  n.robot_orientation_sigma_deg = v[2];
+  return n;
+}
+
+TruthComparison compare_with_truth(const Transform& estimate, const Transform& truth, const SolveProblem& problem) {
+  TruthComparison c;
+  c.rotation_deg = rad_to_deg(rotation_angle_between(estimate.linear(), truth.linear()));
+  c.translation_mm = (estimate.translation() - truth.translation()).norm();
+  double sum = 0.0;
+  for (const Eigen::Vector3d& p : problem.points) {
+    const double e = (estimate * p - truth * p).norm();
+    sum += e * e;
+    c.point_max_mm = std::max(c.point_max_mm, e);
+  }
+  c.point_rms_mm = problem.points.empty() ? 0.0 : std::sqrt(sum / static_cast<double>(problem.points.size()));
+  return c;
+}
+
+namespace {
+
+struct SolveArgs {
+  std::string session;
+  bool json = false;
+  std::string method = "robust";
+  std::string noise = "0.1,0.1,0.02";
+  std::string truth;
+  std::vector<double> poi;
+  double trim = 1.0;
+  std::string out;
+};
+
+void print_human(const SolveReport& r, const SolveProblem& problem, std::ostream& os) {
+  char line[256];
+  const KukaPose& k = r.base_from_workpiece_kuka;
+  os << "base_from_workpiece (method " << (r.method == SolveMethod::paper ? "paper" : "robust") << "): " << r.message
+     << "\n";
+  std::snprintf(line, sizeof line, "  KUKA frame  X %10.3f  Y %10.3f  Z %10.3f mm   A %9.4f  B %9.4f  C %9.4f deg\n", k.x,
+                k.y, k.z, k.a, k.b, k.c);
+  os << line;
+  const Vector6d& s = r.sigma_kuka;
+  std::snprintf(line, sizeof line, "  1 sigma      %10.3f    %10.3f    %10.3f        %9.4f    %9.4f    %9.4f\n", s(0),
+                s(1), s(2), s(3), s(4), s(5));
+  os << line;
+  const Eigen::Matrix4d m = r.base_from_workpiece.matrix();
+  for (int i = 0; i < 4; ++i) {
+    std::snprintf(line, sizeof line, "  [%11.7f %11.7f %11.7f %11.3f]\n", m(i, 0), m(i, 1), m(i, 2), m(i, 3));
+    os << line;
+  }
+  std::snprintf(line, sizeof line, "  chi2/dof %.2f (%d dof)%s%s\n", r.variance_factor, r.dof,
+                r.noise_model_consistent ? "" : "  WARNING: residuals larger than the noise model allows",
+                r.covariance_inflated ? " (uncertainty scaled up accordingly)" : "");
+  os << line;
+  os << "  points (predicted error, 3 sigma):\n";
+  for (const PointResult& p : r.points) {
+    std::snprintf(line, sizeof line, "    %-8s %6.3f mm   %d image(s)\n", p.id.c_str(), p.three_sigma_mm,
+                  p.observations_used);
+    os << line;
+  }
+  for (const PointResult& p : r.points_of_interest) {
+    std::snprintf(line, sizeof line, "    %-8s %6.3f mm   (point of interest)\n", p.id.c_str(), p.three_sigma_mm);
+    os << line;
+  }
+  os << "  observations:\n";
+  for (const ObservationResult& o : r.observations) {
+    const std::size_t pi = problem.observations[o.index].point;
+    std::snprintf(line, sizeof line, "    #%-3zu %-8s %s  residual %7.3f px  %5.2f sigma  %6.3f mm%s%s\n", o.index,
+                  problem.point_ids[pi].c_str(), o.used ? "used    " : "REJECTED", o.residual_norm_px,
+                  o.normalized_residual, o.ray_distance_mm, o.used ? "" : "  ", o.rejection.c_str());
+    os << line;
+  }
+  if (r.guidance) {
+    std::snprintf(line, sizeof line, "  guidance: image %s once more: predicted error %.3f -> %.3f mm\n",
+                  r.guidance->id.c_str(), r.guidance->predicted_error_now_mm, r.guidance->predicted_error_after_mm);
+    os << line;
+  }
+}
+
+int run_solve(const SolveArgs& a) {
+  Session session;
+  SolveProblem problem;
+  try {
+    session = parse_session_text(read_file_bounded(a.session));
+    problem = solve_problem_from_session(session);
+  } catch (const std::exception& e) {
+    std::cerr << "cellalign solve: " << a.session << ": " << e.what() << "\n";
+    return kExitBadInput;
+  }
+  SolveOptions options;
+  options.method = a.method == "paper" ? SolveMethod::paper : SolveMethod::robust;
+  try {
+    options.noise = parse_noise(a.noise);
+  } catch (const CLI::Error& e) {
+    std::cerr << "cellalign solve: " << e.what() << "\n";
+    return kExitBadInput;
+  }
+  if (a.trim < 1.0) options.trim_keep_fraction = a.trim;
+  if (a.poi.size() % 3 != 0) {
+    std::cerr << "cellalign solve: --poi takes x,y,z triples\n";
+    return kExitBadInput;
+  }
+  for (std::size_t i = 0; i + 2 < a.poi.size(); i += 3) options.points_of_interest.emplace_back(a.poi[i], a.poi[i + 1], a.poi[i + 2]);
+
+  const SolveReport report = solve_workpiece_pose(problem, options);
+  std::optional<TruthComparison> cmp;
+  if (!a.truth.empty() && report.ok()) {
+    try {
+      const auto truth = nlohmann::json::parse(read_file_bounded(a.truth));
+      const Eigen::Matrix4d m = matrix_from_json(truth.at("base_from_workpiece"), "base_from_workpiece");
+      cmp = compare_with_truth(report.base_from_workpiece, Transform(m), problem);
+    } catch (const std::exception& e) {
+      std::cerr << "cellalign solve: " << a.truth << ": " << e.what() << "\n";
+      return kExitBadInput;
+    }
+  }
+  if (!report.ok()) {
+    std::cerr << "cellalign solve: " << to_string(report.status) << ": " << report.message << "\n";
+    return kExitSolveFailed;
+  }
+  nlohmann::json doc = result_to_json(report, problem);
+  if (cmp) {
+    doc["ground_truth"] = {{"rotation_error_deg", cmp->rotation_deg},
+                           {"translation_error_mm", cmp->translation_mm},
+                           {"point_rms_error_mm", cmp->point_rms_mm},
+                           {"point_max_error_mm", cmp->point_max_mm}};
+  }
+  if (!a.out.empty()) {
+    try {
+      write_file_atomic(a.out, doc.dump(2) + "\n");
+    } catch (const std::exception& e) {
+      std::cerr << "cellalign solve: " << e.what() << "\n";
+      return kExitBadInput;
+    }
+  }
+  if (a.json) {
+    std::cout << doc.dump(2) << "\n";
+  } else {
+    print_human(report, problem, std::cout);
+    if (cmp) {
+      char line[200];
+      std::snprintf(line, sizeof line,
+                    "  against ground truth: rotation %.4f deg, translation %.3f mm, point error rms %.3f / max %.3f mm "
+                    "(predicted 3 sigma %.3f mm)\n",
+                    cmp->rotation_deg, cmp->translation_mm, cmp->point_rms_mm, cmp->point_max_mm, report.predicted_error_mm);
+      std::cout << line;
+    }
+  }
+  return kExitOk;
+}
+
+}  // namespace
+
+void add_solve_command(CLI::App& app, int& exit_code) {
+  auto args = std::make_shared<SolveArgs>();
+  CLI::App* cmd = app.add_subcommand("solve", "Solve base_from_workpiece from a session file (cellalign.session/1)");
+  cmd->add_option("session", args->session, "session file")->required()->check(CLI::ExistingFile);
+  cmd->add_flag("--json", args->json, "print the result document (cellalign.result/1) instead of a summary");
+  cmd->add_option("--method", args->method, "robust (default) or paper (the paper's pipeline, for comparison)")
+      ->check(CLI::IsMember({"robust", "paper"}));
+  cmd->add_option("--noise", args->noise,
+                  "noise model px,mm,deg: pixel sigma, robot position sigma per axis, orientation sigma per axis")
+      ->capture_default_str();
+  cmd->add_option("--truth", args->truth, "ground truth of a simulation (truth.json): prints the true error");
+  cmd->add_option("--poi", args->poi, "points of interest x,y,z in the workpiece frame (repeatable)")
+      ->delimiter(',');
+  cmd->add_option("--trim", args->trim, "keep only this fraction by ray distance (the paper's 0.8); 1 = off");
+  cmd->add_option("--out", args->out, "also write the result document to this file (atomically)");
+  cmd->footer(
+      "Example:\n  cellalign solve job/session.json --noise 0.1,0.1,0.02 --json > result.json\n"
+      "Exit codes: 0 solved, 1 no trustworthy solution (reason on stderr), 2 bad input.");
+  cmd->callback([args, &exit_code] { exit_code = run_solve(*args); });
+}
+
+}  // namespace cellalign::cli

@@ -1,0 +1,22 @@
+// File helpers of the command-line tool: bounded reads and atomic writes.
+#pragma once
+
+#include <cstddef>
+#include <filesystem>
+#include <string>
+
+namespace cellalign::cli {
+
+// Reads a whole file of at most max_bytes. Throws std::runtime_error naming the file.
+std::string read_file_bounded(const std::filesystem::path& path, std::size_t max_bytes = 64u << 20);
+
+// Writes through a temporary file in the same directory, fsync, rename, fsync of the directory,
+// so a crash leaves either the old or the new file, never half of one. Throws std::runtime_error.
+void write_file_atomic(const std::filesystem::path& path, const std::string& contents);
+
+// Exit codes shared by every subcommand.
+inline constexpr int kExitOk = 0;
+inline constexpr int kExitSolveFailed = 1;  // the input was fine, no trustworthy solution
+inline constexpr int kExitBadInput = 2;     // unreadable or invalid input, bad usage
+
+}  // namespace cellalign::cli
