@@ -1,0 +1,254 @@
+// Accuracy benchmark of the self-positioning solve on the simulated paper cell: the robust
+// method and the paper's pipeline on the same data in the same run, with the bars of the solver
+// issue checked and printed. Usage: bench_solver_accuracy [trials=200] [seed=1]
+// Exit code 0 when every bar is met, 1 otherwise.
+#include "cellalign/simulation.hpp"
+#include "cellalign/solver.hpp"
+
+#include <algorithm>
+#include <cstdio>
+#include <cstdlib>
+#include <string>
+#include <vector>
+
+using namespace cellalign;
+
+namespace {
+
+struct TrialError {
+  bool solved = false;
+  double rotation_deg = 0, translation_mm = 0, point_rms_mm = 0;
+  int covered = 0, points = 0;  // true point error within predicted 3 sigma
+  bool flagged_outlier = false;
+};
+
+TrialError evaluate(const SimulatedCell& cell, const SolveProblem& problem, const SolveReport& r) {
+  TrialError e;
+  if (!r.ok()) return e;
+  e.solved = true;
+  e.rotation_deg = rad_to_deg(rotation_angle_between(r.base_from_workpiece.linear(), cell.base_from_workpiece.linear()));
+  e.translation_mm = (r.base_from_workpiece.translation() - cell.base_from_workpiece.translation()).norm();
+  double sum = 0;
+  for (std::size_t i = 0; i < problem.points.size(); ++i) {
+    const double d = (r.base_from_workpiece * problem.points[i] - cell.base_from_workpiece * problem.points[i]).norm();
+    sum += d * d;
+    ++e.points;
+    e.covered += d <= r.points[i].three_sigma_mm ? 1 : 0;
+  }
+  e.point_rms_mm = std::sqrt(sum / static_cast<double>(problem.points.size()));
+  for (std::size_t k = 0; k < r.observations.size(); ++k)
+    if (cell.outlier_of_observation[k] >= 0 && !r.observations[k].used) e.flagged_outlier = true;
+  return e;
+}
+
+double median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  const std::size_t n = v.size();
+  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+bool wrong_branch(const TrialError& e) { return !e.solved || e.rotation_deg > 1.0; }
+
+CellGeometry subset(const CellGeometry& g, const std::vector<std::size_t>& keep) {
+  CellGeometry s = g;
+  s.points.clear();
+  s.nominal_flange_poses.clear();
+  for (std::size_t i : keep) {
+    s.points.push_back(g.points[i]);
+    s.nominal_flange_poses.push_back(g.nominal_flange_poses[i]);
+  }
+  return s;
+}
+
+SolveOptions options_for(SolveMethod m, std::optional<double> trim = {}) {
+  SolveOptions o;
+  o.method = m;
+  o.trim_keep_fraction = trim;
+  return o;
+}
+
+struct Run {
+  std::vector<TrialError> errors;
+};
+
+int failures = 0;
+void bar(bool ok, const char* what) {
+  std::printf("  [%s] %s\n", ok ? "PASS" : "FAIL", what);
+  failures += ok ? 0 : 1;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  const int trials = argc > 1 ? std::atoi(argv[1]) : 200;
+  const std::uint64_t seed0 = argc > 2 ? std::strtoull(argv[2], nullptr, 10) : 1;
+  const CellGeometry paper = paper_cell_geometry();
+  std::printf("Simulated paper cell: pixel 0.1 px, robot 0.10 mm and 0.02 deg per axis, %d trials, seed %llu\n",
+              trials, static_cast<unsigned long long>(seed0));
+  std::printf("%-34s %-16s %8s %8s %9s %8s %8s\n", "scenario", "method", "solved", "wrong", "t med mm", "pt RMS", "cover3s");
+
+  auto report_row = [](const char* scenario, const char* method, const std::vector<TrialError>& es) {
+    int solved = 0, wrong = 0, covered = 0, points = 0;
+    std::vector<double> t, p;
+    for (const TrialError& e : es) {
+      solved += e.solved;
+      wrong += wrong_branch(e);
+      if (!wrong_branch(e)) {
+        t.push_back(e.translation_mm);
+        p.push_back(e.point_rms_mm);
+      }
+      covered += e.covered;
+      points += e.points;
+    }
+    std::printf("%-34s %-16s %8d %8d %9.3f %8.3f %7.1f%%\n", scenario, method, solved, wrong, median(t), median(p),
+                points ? 100.0 * covered / points : 0.0);
+  };
+
+  // --- 6 images, one per point at the Table 4 poses.
+  std::vector<TrialError> r6, p6;
+  for (int i = 0; i < trials; ++i) {
+    SimulationOptions so;
+    so.seed = seed0 + static_cast<std::uint64_t>(i);
+    const SimulatedCell cell = simulate_cell(paper, so);
+    const SolveProblem problem = solve_problem_from_session(cell.session);
+    r6.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::robust))));
+    p6.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper))));
+  }
+  report_row("6 images", "robust", r6);
+  report_row("6 images", "paper", p6);
+
+  // --- 24 images, 4 per point at varied poses.
+  std::vector<TrialError> r24, p24t, p24;
+  for (int i = 0; i < trials; ++i) {
+    SimulationOptions so;
+    so.seed = 100000 + seed0 + static_cast<std::uint64_t>(i);
+    so.images_per_point = 4;
+    const SimulatedCell cell = simulate_cell(paper, so);
+    const SolveProblem problem = solve_problem_from_session(cell.session);
+    r24.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::robust))));
+    p24t.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper))));
+    p24.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper, 1.0))));
+  }
+  report_row("24 images", "robust", r24);
+  report_row("24 images", "paper 80% trim", p24t);
+  report_row("24 images", "paper no trim", p24);
+
+  // --- one gross outlier among 24.
+  struct OutlierCase {
+    const char* name;
+    OutlierSpec spec;
+  };
+  const OutlierCase cases[] = {{"24 images + swapped label", {OutlierSpec::Kind::label_swap, 0, -1}},
+                               {"24 images + centre 30 px off", {OutlierSpec::Kind::pixel_offset, 30, -1}},
+                               {"24 images + centre 100 px off", {OutlierSpec::Kind::pixel_offset, 100, -1}}};
+  std::vector<std::pair<int, int>> outlier_stats;  // within bound, flagged
+  std::vector<int> paper_outlier_bad;
+  for (const OutlierCase& c : cases) {
+    std::vector<TrialError> ro, po;
+    int within = 0, flagged = 0, paper_bad = 0;
+    for (int i = 0; i < trials; ++i) {
+      SimulationOptions so;
+      so.seed = 200000 + seed0 + static_cast<std::uint64_t>(i);
+      so.images_per_point = 4;
+      const SimulatedCell clean = simulate_cell(paper, so);
+      so.outliers = {c.spec};
+      const SimulatedCell dirty = simulate_cell(paper, so);
+      const SolveProblem pc = solve_problem_from_session(clean.session);
+      const SolveProblem pd = solve_problem_from_session(dirty.session);
+      const TrialError ec = evaluate(clean, pc, solve_workpiece_pose(pc, options_for(SolveMethod::robust)));
+      const TrialError ed = evaluate(dirty, pd, solve_workpiece_pose(pd, options_for(SolveMethod::robust)));
+      const TrialError ep = evaluate(dirty, pd, solve_workpiece_pose(pd, options_for(SolveMethod::paper)));
+      ro.push_back(ed);
+      po.push_back(ep);
+      within += ed.solved && ec.solved && ed.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1;
+      flagged += ed.flagged_outlier;
+      paper_bad += !(ep.solved && ec.solved && ep.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1);
+    }
+    report_row(c.name, "robust", ro);
+    report_row(c.name, "paper 80% trim", po);
+    std::printf("%-34s %-16s within 1.25x+0.1mm of clean: %.1f%%, outlier flagged: %.1f%% (paper outside: %.1f%%)\n", "",
+                "robust", 100.0 * within / trials, 100.0 * flagged / trials, 100.0 * paper_bad / trials);
+    outlier_stats.emplace_back(within, flagged);
+    paper_outlier_bad.push_back(paper_bad);
+  }
+
+  // --- minimal data.
+  std::vector<TrialError> m4, m3;
+  const CellGeometry four = subset(paper, {0, 1, 4, 5});
+  const CellGeometry three = subset(paper, {0, 3, 4});
+  for (int i = 0; i < trials; ++i) {
+    SimulationOptions so;
+    so.seed = 300000 + seed0 + static_cast<std::uint64_t>(i);
+    const SimulatedCell c4 = simulate_cell(four, so);
+    const SolveProblem q4 = solve_problem_from_session(c4.session);
+    m4.push_back(evaluate(c4, q4, solve_workpiece_pose(q4, options_for(SolveMethod::robust))));
+    so.images_per_point = 4;
+    const SimulatedCell c3 = simulate_cell(three, so);
+    const SolveProblem q3 = solve_problem_from_session(c3.session);
+    m3.push_back(evaluate(c3, q3, solve_workpiece_pose(q3, options_for(SolveMethod::robust))));
+  }
+  report_row("4 points x 1 image (P1 P2 P5 P6)", "robust", m4);
+  report_row("3 points x 4 images (P1 P4 P5)", "robust", m3);
+
+  // --- bars.
+  std::printf("\nBars:\n");
+  auto count_wrong = [](const std::vector<TrialError>& es) {
+    return static_cast<int>(std::count_if(es.begin(), es.end(), wrong_branch));
+  };
+  bar(count_wrong(r6) == 0, "6 images: no flipped or wrong-branch robust solution");
+  {
+    std::vector<double> rr, pp;
+    for (int i = 0; i < trials; ++i)
+      if (!wrong_branch(p6[static_cast<std::size_t>(i)])) {
+        rr.push_back(r6[static_cast<std::size_t>(i)].point_rms_mm);
+        pp.push_back(p6[static_cast<std::size_t>(i)].point_rms_mm);
+      }
+    const double ratio = median(rr) / median(pp);
+    std::printf("  6 images: robust/paper point RMS on paper-correct trials (%zu) = %.3f; paper wrong branch %d/%d\n",
+                rr.size(), ratio, count_wrong(p6), trials);
+    bar(ratio <= 1.03, "6 images: point RMS within 3 % of the paper pipeline's where it converged correctly");
+  }
+  {
+    auto med = [](const std::vector<TrialError>& es, bool point) {
+      std::vector<double> v;
+      for (const TrialError& e : es)
+        if (!wrong_branch(e)) v.push_back(point ? e.point_rms_mm : e.translation_mm);
+      return median(v);
+    };
+    const double rp = med(r24, true), rt = med(r24, false);
+    std::printf("  24 images: point RMS robust %.3f / paper trim %.3f / no trim %.3f; t %.3f / %.3f / %.3f mm\n", rp,
+                med(p24t, true), med(p24, true), rt, med(p24t, false), med(p24, false));
+    bar(rp <= 0.85 * med(p24t, true) && rt <= 0.85 * med(p24t, false),
+        "24 images: point RMS and translation >= 15 % lower than the paper with its 80 % trim");
+    bar(rp <= med(p24, true) && rt <= med(p24, false), "24 images: no worse than the paper without the trim");
+  }
+  for (std::size_t c = 0; c < outlier_stats.size(); ++c) {
+    char what[160];
+    std::snprintf(what, sizeof what, "%s: >= 99 %% within 1.25x + 0.1 mm of the clean trial (%.1f %%) and flagged (%.1f %%)",
+                  cases[c].name, 100.0 * outlier_stats[c].first / trials, 100.0 * outlier_stats[c].second / trials);
+    bar(outlier_stats[c].first >= 0.99 * trials && outlier_stats[c].second >= 0.99 * trials, what);
+  }
+  {
+    const int ok4 = trials - count_wrong(m4), ok3 = trials - count_wrong(m3);
+    char what[120];
+    std::snprintf(what, sizeof what, "4 points x 1 image solved correctly in >= 99 %% (%.1f %%)", 100.0 * ok4 / trials);
+    bar(ok4 >= 0.99 * trials, what);
+    std::snprintf(what, sizeof what, "3 points x 4 images solved correctly in >= 98 %% (%.1f %%)", 100.0 * ok3 / trials);
+    bar(ok3 >= 0.98 * trials, what);
+  }
+  {
+    int covered = 0, points = 0;
+    for (const auto* es : {&r6, &r24, &m4, &m3})
+      for (const TrialError& e : *es) {
+        covered += e.covered;
+        points += e.points;
+      }
+    const double f = 100.0 * covered / std::max(points, 1);
+    char what[120];
+    std::snprintf(what, sizeof what, "uncertainty: true point error within predicted 3 sigma in 98-100 %% (%.2f %%)", f);
+    bar(f >= 98.0 && f <= 100.0, what);
+  }
+  std::printf("\n%d bar(s) failed\n", failures);
+  return failures == 0 ? 0 : 1;
+}
