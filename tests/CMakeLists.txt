@@ -19,3 +19,7 @@ foreach(bench_source ${CELLALIGN_BENCHES})
   target_link_libraries(${bench_name} PRIVATE cellalign_core cellalign_sim benchmark::benchmark
     cellalign_warnings)
 endforeach()
+
+# The solver's accuracy bars (a table on stdout; fails when a bar is missed). Not a timing test.
+add_test(NAME solver_accuracy_bars COMMAND bench_solver_accuracy 200 1)
+set_tests_properties(solver_accuracy_bars PROPERTIES TIMEOUT 900)
