@@ -21,16 +21,24 @@ Eigen::Matrix3d rotation_from_kuka_abc(double a_deg, double b_deg, double c_deg)
 }
 
 Eigen::Vector3d kuka_abc_from_rotation(const Eigen::Matrix3d& r) noexcept {
-  // R = Rz(a) Ry(b) Rx(c):  r20 = -sin b,  r00 = cos a cos b,  r10 = sin a cos b,
-  // r21 = cos b sin c,  r22 = cos b cos c. hypot(r00, r10) = |cos b| keeps b accurate near
-  // +-90 degrees, where asin(-r20) would lose half the digits.
+  // R = Rz(a) Ry(b) Rx(c):  r20 = -sin b,  r00 = cos a cos b,  r10 = sin a cos b.
+  // hypot(r00, r10) = |cos b| keeps b accurate near +-90 degrees, where asin(-r20) would lose
+  // half the digits.
   const double cos_b = std::hypot(r(0, 0), r(1, 0));
   const double b = std::atan2(-r(2, 0), cos_b);
+  // Only at the lock itself may c be dropped: Rz(a) Ry(b) misses entries of size cos b, so a
+  // larger threshold would break the rebuild (1e-9 did, by up to 1e-9).
+  constexpr double kLockCosB = 1e-14;
   double a = 0.0;
   double c = 0.0;
-  if (cos_b > 1e-9) {
+  if (cos_b > kLockCosB) {
     a = std::atan2(r(1, 0), r(0, 0));
-    c = std::atan2(r(2, 1), r(2, 2));
+    // c from Rz(a)^T R = Ry(b) Rx(c), whose row 1 is (0, cos c, -sin c), rather than from
+    // atan2(r21, r22): near the lock a carries an error ~eps / cos b, and c taken this way
+    // absorbs it, so the angles still rebuild the matrix to rounding.
+    const double sa = std::sin(a);
+    const double ca = std::cos(a);
+    c = std::atan2(sa * r(0, 2) - ca * r(1, 2), ca * r(1, 1) - sa * r(0, 1));
   } else {
     // Gimbal lock: with c = 0, R = Rz(a) Ry(b) has r01 = -sin a and r11 = cos a.
     a = std::atan2(-r(0, 1), r(1, 1));
