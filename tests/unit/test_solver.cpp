@@ -1,0 +1,194 @@
+// The self-positioning solve against ground truth from the simulated paper cell.
+#include "cellalign/simulation.hpp"
+#include "cellalign/solver.hpp"
+
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <random>
+
+using namespace cellalign;
+
+namespace {
+
+SimulatedCell make_cell(int images_per_point, std::uint64_t seed, double px = 0.1, double mm = 0.1, double deg = 0.02,
+                        std::vector<OutlierSpec> outliers = {}) {
+  SimulationOptions o;
+  o.images_per_point = images_per_point;
+  o.seed = seed;
+  o.pixel_sigma_px = px;
+  o.robot_position_sigma_mm = mm;
+  o.robot_orientation_sigma_deg = deg;
+  o.outliers = std::move(outliers);
+  return simulate_cell(paper_cell_geometry(), o);
+}
+
+double point_rms(const Transform& est, const Transform& truth, const SolveProblem& p) {
+  double s = 0;
+  for (const auto& x : p.points) s += (est * x - truth * x).squaredNorm();
+  return std::sqrt(s / static_cast<double>(p.points.size()));
+}
+
+}  // namespace
+
+TEST(Solver, ExactOnNoiseFreeData) {
+  for (SolveMethod method : {SolveMethod::robust, SolveMethod::paper}) {
+    for (int ipp : {1, 4}) {
+      const SimulatedCell cell = make_cell(ipp, 11, 0, 0, 0);
+      const SolveProblem problem = solve_problem_from_session(cell.session);
+      SolveOptions o;
+      o.method = method;
+      o.trim_keep_fraction = 1.0;
+      const SolveReport r = solve_workpiece_pose(problem, o);
+      ASSERT_TRUE(r.ok()) << r.message;
+      const double scale = cell.base_from_workpiece.translation().norm();
+      EXPECT_LT(rotation_angle_between(r.base_from_workpiece.linear(), cell.base_from_workpiece.linear()), 1e-9);
+      EXPECT_LT((r.base_from_workpiece.translation() - cell.base_from_workpiece.translation()).norm(), 1e-9 * scale);
+      EXPECT_LT(r.rms_px, 1e-6);
+      for (const auto& ob : r.observations) EXPECT_TRUE(ob.used);
+    }
+  }
+}
+
+TEST(Solver, PaperSessionOfTable4Solves) {
+  // The paper's own poses with pixels rendered from its reference frame and our hand-eye.
+  const SimulatedCell cell = make_cell(1, 3);
+  const SolveProblem problem = solve_problem_from_session(cell.session);
+  ASSERT_EQ(problem.observations.size(), 6u);
+  const SolveReport r = solve_workpiece_pose(problem, {});
+  ASSERT_TRUE(r.ok()) << r.message;
+  // 6 images at this noise: a few mm at most at the points (the paper: 1.8 mm at the origin).
+  EXPECT_LT(point_rms(r.base_from_workpiece, cell.base_from_workpiece, problem), 3.0);
+  EXPECT_EQ(r.dof, 6);
+  ASSERT_TRUE(r.guidance.has_value());
+  EXPECT_LT(r.guidance->predicted_error_after_mm, r.guidance->predicted_error_now_mm);
+}
+
+TEST(Solver, MonteCarloAccuracyAndCoverage) {
+  // 60 trials of 24 images: the median point error is near the maximum-likelihood level and the
+  // predicted 3-sigma error covers the true one at nearly every point.
+  std::vector<double> rms;
+  int covered = 0, total = 0;
+  for (int t = 0; t < 60; ++t) {
+    const SimulatedCell cell = make_cell(4, 1000 + static_cast<std::uint64_t>(t));
+    const SolveProblem problem = solve_problem_from_session(cell.session);
+    const SolveReport r = solve_workpiece_pose(problem, {});
+    ASSERT_TRUE(r.ok()) << r.message;
+    rms.push_back(point_rms(r.base_from_workpiece, cell.base_from_workpiece, problem));
+    for (std::size_t i = 0; i < problem.points.size(); ++i) {
+      const double e = (r.base_from_workpiece * problem.points[i] - cell.base_from_workpiece * problem.points[i]).norm();
+      covered += e <= r.points[i].three_sigma_mm;
+      ++total;
+    }
+  }
+  std::sort(rms.begin(), rms.end());
+  EXPECT_LT(rms[rms.size() / 2], 0.35);  // reference: ML ~0.18-0.25 mm
+  EXPECT_GE(static_cast<double>(covered) / total, 0.97);
+}
+
+TEST(Solver, FlagsSwappedLabelAndOffsetCentre) {
+  for (OutlierSpec spec : {OutlierSpec{OutlierSpec::Kind::label_swap, 0, 5}, OutlierSpec{OutlierSpec::Kind::pixel_offset, 30, 9},
+                           OutlierSpec{OutlierSpec::Kind::pixel_offset, 100, 17}}) {
+    const SimulatedCell clean = make_cell(4, 77);
+    const SimulatedCell dirty = make_cell(4, 77, 0.1, 0.1, 0.02, {spec});
+    const SolveProblem pc = solve_problem_from_session(clean.session);
+    const SolveProblem pd = solve_problem_from_session(dirty.session);
+    const SolveReport rc = solve_workpiece_pose(pc, {});
+    const SolveReport rd = solve_workpiece_pose(pd, {});
+    ASSERT_TRUE(rc.ok() && rd.ok());
+    const auto k = static_cast<std::size_t>(spec.observation);
+    EXPECT_FALSE(rd.observations[k].used);
+    EXPECT_FALSE(rd.observations[k].rejection.empty());
+    EXPECT_LE(point_rms(rd.base_from_workpiece, dirty.base_from_workpiece, pd),
+              1.25 * point_rms(rc.base_from_workpiece, clean.base_from_workpiece, pc) + 0.1);
+    EXPECT_EQ(rd.worst_observation, static_cast<int>(k));
+  }
+}
+
+TEST(Solver, RailFoldsIntoWorldFrame) {
+  // The same cell seen from a robot moved along a rail: reported base poses shift by -e along the
+  // rail, the solve (in the rail's world frame) gives the same answer.
+  SimulatedCell cell = make_cell(2, 5, 0, 0, 0);
+  Session s = cell.session;
+  s.rail = LinearRail{};
+  s.rail->direction = Eigen::Vector3d(1, 0, 0);
+  for (std::size_t k = 0; k < s.observations.size(); ++k) {
+    const double e = 100.0 * static_cast<double>(k);
+    s.observations[k].external_axis = e;
+    s.observations[k].base_from_flange.pretranslate(Eigen::Vector3d(-e, 0, 0));
+  }
+  const SolveProblem problem = solve_problem_from_session(s);
+  const SolveReport r = solve_workpiece_pose(problem, {});
+  ASSERT_TRUE(r.ok()) << r.message;
+  EXPECT_LT((r.base_from_workpiece.translation() - cell.base_from_workpiece.translation()).norm(), 1e-6);
+}
+
+TEST(Solver, ClearFailures) {
+  const SimulatedCell cell = make_cell(1, 9);
+  const SolveProblem full = solve_problem_from_session(cell.session);
+  {
+    SolveProblem p = full;
+    p.observations.resize(3);
+    EXPECT_EQ(solve_workpiece_pose(p, {}).status, SolveStatus::too_few_observations);
+  }
+  {
+    SolveProblem p = full;
+    for (auto& o : p.observations) o.point = o.point % 2;  // only P1 and P2
+    EXPECT_EQ(solve_workpiece_pose(p, {}).status, SolveStatus::too_few_points);
+  }
+  {
+    SolveProblem p = full;
+    for (auto& o : p.observations) o.base_from_flange = p.observations[0].base_from_flange;
+    EXPECT_EQ(solve_workpiece_pose(p, {}).status, SolveStatus::single_pose);
+  }
+  {
+    SolveProblem p = full;
+    for (std::size_t i = 0; i < p.points.size(); ++i) p.points[i] = Eigen::Vector3d(100.0 * static_cast<double>(i), 0, 0);
+    EXPECT_EQ(solve_workpiece_pose(p, {}).status, SolveStatus::points_collinear);
+  }
+  {
+    // Pixels scattered at random: nothing agrees.
+    SolveProblem p = solve_problem_from_session(make_cell(4, 9).session);
+    std::mt19937 rng(3);
+    std::uniform_real_distribution<double> u(100, 1900);
+    for (auto& o : p.observations) o.pixel = Eigen::Vector2d(u(rng), u(rng));
+    EXPECT_EQ(solve_workpiece_pose(p, {}).status, SolveStatus::no_consensus);
+  }
+  {
+    SolveProblem p = full;
+    p.observations[2].pixel.x() = std::numeric_limits<double>::quiet_NaN();
+    EXPECT_EQ(solve_workpiece_pose(p, {}).status, SolveStatus::invalid_input);
+  }
+  {
+    SolveProblem p = full;
+    p.observations[1].point = 99;
+    EXPECT_EQ(solve_workpiece_pose(p, {}).status, SolveStatus::invalid_input);
+  }
+  {
+    SolveOptions o;
+    o.method = SolveMethod::paper;
+    SolveProblem p = full;
+    p.observations.resize(5);
+    EXPECT_EQ(solve_workpiece_pose(p, o).status, SolveStatus::too_few_observations);
+  }
+}
+
+TEST(Solver, SameInputSameAnswer) {
+  const SolveProblem p = solve_problem_from_session(make_cell(4, 21).session);
+  const SolveReport a = solve_workpiece_pose(p, {});
+  const SolveReport b = solve_workpiece_pose(p, {});
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_EQ(a.base_from_workpiece.matrix(), b.base_from_workpiece.matrix());
+}
+
+TEST(Solver, ResultDocumentHasContractFields) {
+  const SolveProblem p = solve_problem_from_session(make_cell(1, 2).session);
+  const SolveReport r = solve_workpiece_pose(p, {});
+  ASSERT_TRUE(r.ok());
+  const nlohmann::json j = result_to_json(r, p);
+  const ResultSummary s = parse_result(j);
+  EXPECT_TRUE(s.base_from_workpiece.matrix().isApprox(r.base_from_workpiece.matrix(), 1e-12));
+  EXPECT_NEAR(s.rms_px, r.rms_px, 1e-12);
+  ASSERT_EQ(s.observations.size(), p.observations.size());
+  EXPECT_NEAR(s.base_from_workpiece_kuka.a, r.base_from_workpiece_kuka.a, 1e-12);
+}
