@@ -44,6 +44,7 @@ nlohmann::json result_to_json(const SolveReport& report, const SolveProblem& pro
                         {"residual_px", o.residual_norm_px},
                         {"residual_uv_px", vec(o.residual_px)},
                         {"normalized_residual", std::isfinite(o.normalized_residual) ? nlohmann::json(o.normalized_residual) : nlohmann::json()},
+                        {"outlier_test_sigma", std::isfinite(o.outlier_test) ? nlohmann::json(o.outlier_test) : nlohmann::json()},
                         {"ray_distance_mm", o.ray_distance_mm}};
     if (o.index < problem.observations.size()) {
       const std::size_t p = problem.observations[o.index].point;

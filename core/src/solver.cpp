@@ -328,14 +328,19 @@ RansacResult lo_ransac(const SolveProblem& problem, const std::vector<Prepared>&
     ++result.hypotheses;
     score(problem, prep, t, n, threshold2, candidate);
     if (candidate.cost >= result.best.cost) return;
-    // Local optimization: refit on the inliers and rescore until the consensus stops improving.
+    // Local optimization: refit on everything within a loose threshold that shrinks to the
+    // real one, rescoring each time. A minimal sample from noisy rays extrapolates poorly to far
+    // points (here: weak depth, nearly parallel rays), so the true inliers of a good hypothesis
+    // can sit beyond the threshold until the pose has been refit on more than the sample.
     Scored current = candidate;
-    for (int round = 0; round < 4 && current.inliers.size() >= 3; ++round) {
-      const Transform refit = refine_ray_distance(problem, prep, current.inliers, current.pose, n, 4);
+    Scored loose;
+    for (double factor : {1e12, 16.0, 4.0, 1.0, 1.0}) {
+      score(problem, prep, current.pose, n, factor * threshold2, loose);
+      if (loose.inliers.size() < 3) continue;
+      const Transform refit = refine_ray_distance(problem, prep, loose.inliers, current.pose, n, 4);
       Scored next;
       score(problem, prep, refit, n, threshold2, next);
-      if (next.cost >= current.cost - 1e-9) break;
-      current = std::move(next);
+      if (next.cost < current.cost - 1e-9) current = std::move(next);
     }
     result.best = std::move(current);
     result.found = true;
@@ -408,9 +413,17 @@ std::vector<double> paper_scores(const std::vector<Prepared>& prep, const std::v
   return scores;
 }
 
-std::vector<std::size_t> trim_by_paper_score(const std::vector<Prepared>& prep, const std::vector<std::size_t>& subset,
-                                             double keep_fraction) {
-  const std::vector<double> scores = paper_scores(prep, subset);
+std::vector<std::size_t> trim_by_paper_score(const std::vector<Prepared>& prep, const std::vector<Linearized>& lin,
+                                             const std::vector<std::size_t>& subset, double keep_fraction,
+                                             SolveOptions::TrimScore how) {
+  std::vector<double> scores;
+  if (how == SolveOptions::TrimScore::ray_distance) {
+    scores = paper_scores(prep, subset);
+  } else {
+    scores.assign(prep.size(), 0.0);
+    for (std::size_t k : subset)
+      scores[k] = lin[k].valid ? lin[k].residual.norm() : std::numeric_limits<double>::infinity();
+  }
   std::vector<std::size_t> order = subset;
   std::stable_sort(order.begin(), order.end(), [&](std::size_t x, std::size_t y) { return scores[x] < scores[y]; });
   const std::size_t keep = std::max<std::size_t>(
@@ -490,6 +503,41 @@ Vector6d kuka_sigma(const Transform& t, const Matrix6d& cov) {
   (void)k0;
   const Matrix6d c = j * cov * j.transpose();
   return c.diagonal().cwiseMax(0.0).cwiseSqrt();
+}
+
+// Outlier test statistic of every observation against the fit on `used`, chi-square with 2 dof
+// for a good one. In whitened form (r = W residual, A = W J, N = sum over used of A^T A):
+//   used k:      r^T (I - A N^-1 A^T)^-1 r   (studentized: the fit includes k)
+//   not used k:  r^T (I + A N^-1 A^T)^-1 r   (predictive: the fit excludes k)
+// Both equal the statistic of k against the fit without k (exact for linear least squares).
+// An observation the others cannot check (I - H nearly singular) gets 0: it cannot be judged.
+std::vector<double> outlier_statistics(const std::vector<Linearized>& lin, const std::vector<std::size_t>& used,
+                                       std::size_t count) {
+  std::vector<double> stat(count, std::numeric_limits<double>::infinity());
+  Matrix6d info = Matrix6d::Zero();
+  for (std::size_t k : used) {
+    if (!lin[k].valid) continue;
+    const Eigen::Matrix<double, 2, 6> a = lin[k].whitening * lin[k].jacobian;
+    info.noalias() += a.transpose() * a;
+  }
+  const Eigen::LDLT<Matrix6d> ldlt(info);
+  if (ldlt.info() != Eigen::Success) return stat;
+  std::vector<char> is_used(count, 0);
+  for (std::size_t k : used) is_used[k] = 1;
+  for (std::size_t k = 0; k < count; ++k) {
+    if (!lin[k].valid) continue;
+    const Eigen::Matrix<double, 2, 6> a = lin[k].whitening * lin[k].jacobian;
+    const Eigen::Vector2d r = lin[k].whitening * lin[k].residual;
+    const Eigen::Matrix2d h = a * ldlt.solve(a.transpose());
+    const Eigen::Matrix2d m = is_used[k] ? Eigen::Matrix2d(Eigen::Matrix2d::Identity() - h)
+                                         : Eigen::Matrix2d(Eigen::Matrix2d::Identity() + h);
+    if (is_used[k] && m.determinant() < 1e-6) {
+      stat[k] = 0.0;
+      continue;
+    }
+    stat[k] = r.dot(m.inverse() * r);
+  }
+  return stat;
 }
 
 SolveReport fail(SolveReport report, SolveStatus status, std::string message) {
@@ -589,12 +637,13 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
     for (const Prepared& p : prep) several |= ++per_point[p.point] >= 2;
     const double keep = options.trim_keep_fraction.value_or(0.8);
     if (several && keep < 1.0) {
-      used = trim_by_paper_score(prep, all, keep);
+      linearize_all(problem, prep, pose, options, n, lin);
+      used = trim_by_paper_score(prep, lin, all, keep, options.trim_score);
       r = refine_subset(problem, prep, lin, used, pose, false);
       report.stats.refine_iterations += r.iterations;
       pose = r.base_from_workpiece;
       for (std::size_t k2 : all)
-        if (!std::binary_search(used.begin(), used.end(), k2)) reasons[k2] = "trimmed: outside the best 80 % by ray-to-point distance (paper)";
+        if (!std::binary_search(used.begin(), used.end(), k2)) reasons[k2] = "trimmed: outside the kept fraction (the paper's fixed trim)";
     }
     linearize_all(problem, prep, pose, options, n, lin);
   } else {
@@ -614,15 +663,17 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       report.stats.refine_iterations += r.iterations;
       if (r.usable) pose = r.base_from_workpiece;
       linearize_all(problem, prep, pose, options, n, lin);
+      // The test statistic is the studentized residual (leave-one-out predictive residual):
+      // a high-leverage good observation has a small residual in the fit that includes it and a
+      // large one in the fit that leaves it out, so neither residual alone is fair.
+      const std::vector<double> stat = outlier_statistics(lin, used, count);
       // Worst used observation beyond the threshold goes; one at a time, since one gross error
       // drags the fit and inflates its neighbours' residuals.
       double worst = -1;
       std::size_t worst_k = 0;
       for (std::size_t k : used) {
-        const double e2 = lin[k].valid ? (lin[k].whitening * lin[k].residual).squaredNorm()
-                                       : std::numeric_limits<double>::infinity();
-        if (e2 > worst) {
-          worst = e2;
+        if (stat[k] > worst) {
+          worst = stat[k];
           worst_k = k;
         }
       }
@@ -636,7 +687,7 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       bool admitted = false;
       for (std::size_t k = 0; k < count; ++k) {
         if (removed.count(k) || std::find(used.begin(), used.end(), k) != used.end() || !lin[k].valid) continue;
-        if ((lin[k].whitening * lin[k].residual).squaredNorm() < threshold2) {
+        if (stat[k] < threshold2) {
           used.push_back(k);
           admitted = true;
         }
@@ -650,20 +701,22 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
                   "no consensus: only " + std::to_string(used.size()) + " of " + std::to_string(count) +
                       " observations agree within the noise model");
     if (options.trim_keep_fraction && *options.trim_keep_fraction < 1.0) {
-      const std::vector<std::size_t> kept = trim_by_paper_score(prep, used, *options.trim_keep_fraction);
+      const std::vector<std::size_t> kept = trim_by_paper_score(prep, lin, used, *options.trim_keep_fraction, options.trim_score);
       for (std::size_t k : used)
-        if (!std::binary_search(kept.begin(), kept.end(), k)) reasons[k] = "trimmed: outside the kept fraction by ray-to-point distance";
+        if (!std::binary_search(kept.begin(), kept.end(), k)) reasons[k] = "trimmed: outside the kept fraction (the paper's fixed trim)";
       used = kept;
       const detail::RefineResult r = refine_subset(problem, prep, lin, used, pose, true);
       if (r.usable) pose = r.base_from_workpiece;
       linearize_all(problem, prep, pose, options, n, lin);
     }
+  }
+
+  const std::vector<double> stat = outlier_statistics(lin, used, count);
     for (std::size_t k = 0; k < count; ++k) {
       if (std::binary_search(used.begin(), used.end(), k) || reasons.count(k)) continue;
-      const double e = lin[k].valid ? (lin[k].whitening * lin[k].residual).norm() : std::numeric_limits<double>::infinity();
       char buf[160];
-      std::snprintf(buf, sizeof buf, "outlier: normalized residual %.1f sigma exceeds %.1f sigma", e,
-                    report.inlier_threshold_sigma);
+      std::snprintf(buf, sizeof buf, "outlier: residual %.1f sigma (studentized) exceeds %.1f sigma",
+                    std::sqrt(stat[k]), report.inlier_threshold_sigma);
       std::string reason = buf;
       // A label swap shows as a ray that passes through another locating point.
       for (std::size_t j = 0; j < problem.points.size(); ++j) {
@@ -676,7 +729,6 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       }
       reasons[k] = reason;
     }
-  }
 
   // Information matrix and covariance at the final pose.
   Matrix6d info = Matrix6d::Zero();
@@ -725,9 +777,10 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
     }
     const Eigen::Vector3d v = pose * problem.points[prep[k].point] - prep[k].ray.origin;
     o.ray_distance_mm = (v - v.dot(prep[k].ray.direction) * prep[k].ray.direction).norm();
+    o.outlier_test = std::sqrt(stat[k]);
     if (!o.used) o.rejection = reasons.count(k) ? reasons[k] : "not used";
-    if (o.normalized_residual > worst_e) {
-      worst_e = o.normalized_residual;
+    if (o.outlier_test > worst_e) {
+      worst_e = o.outlier_test;
       report.worst_observation = static_cast<int>(k);
     }
   }

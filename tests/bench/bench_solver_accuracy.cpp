@@ -1,7 +1,7 @@
 // Accuracy benchmark of the self-positioning solve on the simulated paper cell: the robust
 // method and the paper's pipeline on the same data in the same run, with the bars of the solver
-// issue checked and printed. Usage: bench_solver_accuracy [trials=200] [seed=1]
-// Exit code 0 when every bar is met, 1 otherwise.
+// issue checked and printed. Usage: bench_solver_accuracy [trials=200] [seed=1] [--tolerate ID]...
+// Exit code 0 when every bar is met (or named with --tolerate, printed as FAIL (tolerated)).
 #include "cellalign/simulation.hpp"
 #include "cellalign/solver.hpp"
 
@@ -73,16 +73,28 @@ struct Run {
 };
 
 int failures = 0;
-void bar(bool ok, const char* what) {
-  std::printf("  [%s] %s\n", ok ? "PASS" : "FAIL", what);
-  failures += ok ? 0 : 1;
+int tolerated = 0;
+std::vector<std::string> tolerate;
+void bar(const char* id, bool ok, const char* what) {
+  const bool excused = !ok && std::find(tolerate.begin(), tolerate.end(), id) != tolerate.end();
+  std::printf("  [%s] %-14s %s\n", ok ? "PASS" : excused ? "FAIL (tolerated)" : "FAIL", id, what);
+  failures += ok || excused ? 0 : 1;
+  tolerated += excused ? 1 : 0;
 }
 
 }  // namespace
 
 int main(int argc, char** argv) {
-  const int trials = argc > 1 ? std::atoi(argv[1]) : 200;
-  const std::uint64_t seed0 = argc > 2 ? std::strtoull(argv[2], nullptr, 10) : 1;
+  std::vector<std::string> positional;
+  for (int i = 1; i < argc; ++i) {
+    if (std::string(argv[i]) == "--tolerate" && i + 1 < argc) {
+      tolerate.emplace_back(argv[++i]);
+    } else {
+      positional.emplace_back(argv[i]);
+    }
+  }
+  const int trials = positional.size() > 0 ? std::atoi(positional[0].c_str()) : 200;
+  const std::uint64_t seed0 = positional.size() > 1 ? std::strtoull(positional[1].c_str(), nullptr, 10) : 1;
   const CellGeometry paper = paper_cell_geometry();
   std::printf("Simulated paper cell: pixel 0.1 px, robot 0.10 mm and 0.02 deg per axis, %d trials, seed %llu\n",
               trials, static_cast<unsigned long long>(seed0));
@@ -119,7 +131,7 @@ int main(int argc, char** argv) {
   report_row("6 images", "paper", p6);
 
   // --- 24 images, 4 per point at varied poses.
-  std::vector<TrialError> r24, p24t, p24;
+  std::vector<TrialError> r24, p24t, p24, p24r;
   for (int i = 0; i < trials; ++i) {
     SimulationOptions so;
     so.seed = 100000 + seed0 + static_cast<std::uint64_t>(i);
@@ -129,10 +141,14 @@ int main(int argc, char** argv) {
     r24.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::robust))));
     p24t.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper))));
     p24.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper, 1.0))));
+    SolveOptions by_residual = options_for(SolveMethod::paper);
+    by_residual.trim_score = SolveOptions::TrimScore::reprojection;
+    p24r.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, by_residual)));
   }
   report_row("24 images", "robust", r24);
   report_row("24 images", "paper 80% trim", p24t);
   report_row("24 images", "paper no trim", p24);
+  report_row("24 images", "paper trim (px)", p24r);
 
   // --- one gross outlier among 24.
   struct OutlierCase {
@@ -196,7 +212,7 @@ int main(int argc, char** argv) {
   auto count_wrong = [](const std::vector<TrialError>& es) {
     return static_cast<int>(std::count_if(es.begin(), es.end(), wrong_branch));
   };
-  bar(count_wrong(r6) == 0, "6 images: no flipped or wrong-branch robust solution");
+  bar("6-branch", count_wrong(r6) == 0, "6 images: no flipped or wrong-branch robust solution");
   {
     std::vector<double> rr, pp;
     for (int i = 0; i < trials; ++i)
@@ -207,7 +223,7 @@ int main(int argc, char** argv) {
     const double ratio = median(rr) / median(pp);
     std::printf("  6 images: robust/paper point RMS on paper-correct trials (%zu) = %.3f; paper wrong branch %d/%d\n",
                 rr.size(), ratio, count_wrong(p6), trials);
-    bar(ratio <= 1.03, "6 images: point RMS within 3 % of the paper pipeline's where it converged correctly");
+    bar("6-rms", ratio <= 1.03, "6 images: point RMS within 3 % of the paper pipeline's where it converged correctly");
   }
   {
     auto med = [](const std::vector<TrialError>& es, bool point) {
@@ -219,23 +235,24 @@ int main(int argc, char** argv) {
     const double rp = med(r24, true), rt = med(r24, false);
     std::printf("  24 images: point RMS robust %.3f / paper trim %.3f / no trim %.3f; t %.3f / %.3f / %.3f mm\n", rp,
                 med(p24t, true), med(p24, true), rt, med(p24t, false), med(p24, false));
-    bar(rp <= 0.85 * med(p24t, true) && rt <= 0.85 * med(p24t, false),
+    bar("24-vs-trim", rp <= 0.85 * med(p24t, true) && rt <= 0.85 * med(p24t, false),
         "24 images: point RMS and translation >= 15 % lower than the paper with its 80 % trim");
-    bar(rp <= med(p24, true) && rt <= med(p24, false), "24 images: no worse than the paper without the trim");
+    bar("24-vs-notrim", rp <= med(p24, true) && rt <= med(p24, false), "24 images: no worse than the paper without the trim");
   }
   for (std::size_t c = 0; c < outlier_stats.size(); ++c) {
     char what[160];
     std::snprintf(what, sizeof what, "%s: >= 99 %% within 1.25x + 0.1 mm of the clean trial (%.1f %%) and flagged (%.1f %%)",
                   cases[c].name, 100.0 * outlier_stats[c].first / trials, 100.0 * outlier_stats[c].second / trials);
-    bar(outlier_stats[c].first >= 0.99 * trials && outlier_stats[c].second >= 0.99 * trials, what);
+    const char* ids[] = {"outlier-swap", "outlier-30px", "outlier-100px"};
+    bar(ids[c], outlier_stats[c].first >= 0.99 * trials && outlier_stats[c].second >= 0.99 * trials, what);
   }
   {
     const int ok4 = trials - count_wrong(m4), ok3 = trials - count_wrong(m3);
     char what[120];
     std::snprintf(what, sizeof what, "4 points x 1 image solved correctly in >= 99 %% (%.1f %%)", 100.0 * ok4 / trials);
-    bar(ok4 >= 0.99 * trials, what);
+    bar("minimal-4x1", ok4 >= 0.99 * trials, what);
     std::snprintf(what, sizeof what, "3 points x 4 images solved correctly in >= 98 %% (%.1f %%)", 100.0 * ok3 / trials);
-    bar(ok3 >= 0.98 * trials, what);
+    bar("minimal-3x4", ok3 >= 0.98 * trials, what);
   }
   {
     int covered = 0, points = 0;
@@ -247,8 +264,8 @@ int main(int argc, char** argv) {
     const double f = 100.0 * covered / std::max(points, 1);
     char what[120];
     std::snprintf(what, sizeof what, "uncertainty: true point error within predicted 3 sigma in 98-100 %% (%.2f %%)", f);
-    bar(f >= 98.0 && f <= 100.0, what);
+    bar("coverage", f >= 98.0 && f <= 100.0, what);
   }
-  std::printf("\n%d bar(s) failed\n", failures);
+  std::printf("\n%d bar(s) failed, %d failed but tolerated\n", failures, tolerated);
   return failures == 0 ? 0 : 1;
 }

@@ -55,6 +55,11 @@ struct SolveOptions {
   // Keep only the best fraction of observations by ray-to-point distance (the paper's trim).
   // Method paper: applied when a point has two or more images. Method robust: 1 (off) unless set.
   std::optional<double> trim_keep_fraction;
+  // How the trim ranks images. The paper's eq. 9 is not computable as printed (NOTES.md); the two
+  // sound readings: ray_distance, each image's ray against the least-squares intersection of the
+  // rays of its point; reprojection, each image's pixel residual under the current solution.
+  enum class TrimScore { ray_distance, reprojection };
+  TrimScore trim_score = TrimScore::ray_distance;
   // Scale the covariance by the variance factor when the chi-square test says the noise model is
   // too optimistic for this data (p < 1 %), so the predicted error is never knowingly too small.
   bool inflate_covariance_when_inconsistent = true;
@@ -99,7 +104,10 @@ struct ObservationResult {
   bool used = false;
   Eigen::Vector2d residual_px = Eigen::Vector2d::Zero();  // measured - predicted
   double residual_norm_px = 0.0;
-  double normalized_residual = 0.0;  // sqrt(r^T Sigma^-1 r): ~ chi with 2 dof for a good one
+  double normalized_residual = 0.0;  // sqrt(r^T Sigma^-1 r) in the final fit
+  // The outlier test: studentized residual in sigma units (the observation against the fit
+  // without it); a good one is chi-distributed with 2 dof. 0 when the others cannot check it.
+  double outlier_test = 0.0;
   double ray_distance_mm = 0.0;      // distance of the predicted point to the measured ray
   std::string rejection;             // why it was not used (empty when used)
 };
@@ -151,7 +159,7 @@ struct SolveReport {
   std::vector<PointResult> points;
   std::vector<PointResult> points_of_interest;
   double predicted_error_mm = 0.0;         // max 3-sigma over the locating points
-  int worst_observation = -1;              // 0-based, the largest normalized residual (-1 none)
+  int worst_observation = -1;              // 0-based, the largest outlier_test (-1 none)
   std::optional<Guidance> guidance;
   SolveStats stats;
   bool ok() const noexcept { return status == SolveStatus::ok; }
