@@ -182,19 +182,18 @@ int root_candidates(const Poly<D>& p, double lo, double hi, std::array<double, 2
   return count;
 }
 
-// Real roots of x^2 + b x + c (a tangent pair when the discriminant is negative by rounding only).
-int monic_quadratic_roots(double b, double c, std::array<double, 2>& roots) noexcept {
-  double discriminant = b * b - 4.0 * c;
-  if (discriminant < 0.0) {
-    if (discriminant < -1e-12 * (b * b + 4.0 * std::abs(c))) return 0;
-    discriminant = 0.0;
+// Starting values for the real roots of x^2 + b x + c: the two roots, or the vertex -b/2 when the
+// discriminant is negative. The latter is a start for Newton on the full system, for a pair of
+// roots that rounding pushed into the complex plane (a ray almost tangent to a sphere).
+int quadratic_root_starts(double b, double c, std::array<double, 2>& roots) noexcept {
+  const double discriminant = b * b - 4.0 * c;
+  if (!(discriminant > 0.0)) {
+    roots[0] = -0.5 * b;
+    return std::isfinite(roots[0]) ? 1 : 0;
   }
-  // q = -(b + sign(b) sqrt(disc)) / 2 avoids cancellation; the roots are q and c / q.
+  // q = -(b + sign(b) sqrt(disc)) / 2 avoids cancellation (q != 0 as disc > 0); the roots are q
+  // and c / q.
   const double q = -0.5 * (b + std::copysign(std::sqrt(discriminant), b));
-  if (q == 0.0) {  // b = c = 0
-    roots[0] = 0.0;
-    return 1;
-  }
   roots[0] = q;
   roots[1] = c / q;
   return 2;
@@ -423,8 +422,8 @@ int solve_generalized_p3p(const std::array<Ray, 3>& rays, const std::array<Eigen
     }
     std::array<double, 2> l2{};
     std::array<double, 2> l3{};
-    const int n2 = monic_quadratic_roots(b2, evaluate(C2, l1), l2);
-    const int n3 = monic_quadratic_roots(evaluate(B3, l1), evaluate(C3, l1), l3);
+    const int n2 = quadratic_root_starts(b2, evaluate(C2, l1), l2);
+    const int n3 = quadratic_root_starts(evaluate(B3, l1), evaluate(C3, l1), l3);
     for (int i = 0; i < n2; ++i)
       for (int j = 0; j < n3; ++j) polish_and_record(l1, l2[i], l3[j]);
   }
