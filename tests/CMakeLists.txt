@@ -9,6 +9,7 @@ foreach(test_source ${CELLALIGN_UNIT_TESTS})
   target_compile_definitions(${test_name} PRIVATE
     CELLALIGN_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data"
     CELLALIGN_CLI="$<TARGET_FILE:cellalign>")
+  add_dependencies(${test_name} cellalign)
   gtest_discover_tests(${test_name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 600)
 endforeach()
 

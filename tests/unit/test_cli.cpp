@@ -1,0 +1,105 @@
+// The cellalign command line end to end: simulate, solve, exit codes, the result contract.
+#include "cellalign/session.hpp"
+
+#include <gtest/gtest.h>
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <string>
+#include <sys/wait.h>
+
+namespace fs = std::filesystem;
+
+namespace {
+
+struct CliRun {
+  int exit_code = -1;
+  std::string out;
+};
+
+// Runs the tool with stdout captured (stderr to a file so the tests do not depend on its text).
+CliRun run(const std::string& args) {
+  const std::string cmd = std::string(CELLALIGN_CLI) + " " + args + " 2>/dev/null";
+  CliRun r;
+  FILE* p = popen(cmd.c_str(), "r");
+  if (!p) return r;
+  char buf[4096];
+  std::size_t n = 0;
+  while ((n = fread(buf, 1, sizeof buf, p)) > 0) r.out.append(buf, n);
+  const int status = pclose(p);
+  r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+  return r;
+}
+
+fs::path temp_dir(const std::string& name) {
+  const fs::path d = fs::temp_directory_path() / ("cellalign_test_cli_" + name + "_" + std::to_string(getpid()));
+  fs::remove_all(d);
+  fs::create_directories(d);
+  return d;
+}
+
+void write(const fs::path& p, const std::string& text) {
+  std::ofstream f(p);
+  f << text;
+}
+
+}  // namespace
+
+TEST(Cli, SimulateThenSolveMatchesTruth) {
+  const fs::path d = temp_dir("solve");
+  ASSERT_EQ(run("simulate --out " + d.string() + " --images-per-point 4 --outlier swap --seed 3").exit_code, 0);
+  const CliRun r = run("solve " + (d / "session.json").string() + " --json --truth " + (d / "truth.json").string());
+  ASSERT_EQ(r.exit_code, 0);
+  const nlohmann::json doc = nlohmann::json::parse(r.out);
+  const cellalign::ResultSummary s = cellalign::parse_result(doc);
+  EXPECT_EQ(s.observations.size(), 24u);
+  int rejected = 0;
+  for (const auto& o : s.observations) rejected += o.used ? 0 : 1;
+  EXPECT_GE(rejected, 1);  // the swapped label
+  // Against the simulation's truth: sub-millimetre at the points, as predicted.
+  EXPECT_LT(doc["ground_truth"]["point_rms_error_mm"].get<double>(), 0.6);
+  EXPECT_LT(doc["ground_truth"]["point_max_error_mm"].get<double>(),
+            doc["uncertainty"]["predicted_error_3sigma_mm"].get<double>());
+  fs::remove_all(d);
+}
+
+TEST(Cli, PaperMethodAndHumanSummary) {
+  const fs::path d = temp_dir("paper");
+  ASSERT_EQ(run("simulate --out " + d.string() + " --seed 4").exit_code, 0);
+  const CliRun human = run("solve " + (d / "session.json").string() + " --method paper");
+  EXPECT_EQ(human.exit_code, 0);
+  EXPECT_FALSE(human.out.empty());
+  const CliRun j = run("solve " + (d / "session.json").string() + " --method paper --json");
+  ASSERT_EQ(j.exit_code, 0);
+  EXPECT_EQ(nlohmann::json::parse(j.out)["method"], "paper");
+  fs::remove_all(d);
+}
+
+TEST(Cli, ExitCodesSeparateBadInputFromFailureToSolve) {
+  const fs::path d = temp_dir("codes");
+  write(d / "garbage.json", "{ not json");
+  EXPECT_EQ(run("solve " + (d / "garbage.json").string()).exit_code, 2);
+  EXPECT_EQ(run("solve " + (d / "missing.json").string()).exit_code, 2);
+  EXPECT_EQ(run("solve").exit_code, 2);
+  EXPECT_EQ(run("frobnicate").exit_code, 2);
+
+  // A valid session whose observations cannot be solved: only two distinct points.
+  ASSERT_EQ(run("simulate --out " + d.string() + " --seed 5").exit_code, 0);
+  nlohmann::json s = nlohmann::json::parse(std::ifstream(d / "session.json"));
+  for (auto& o : s["observations"]) o["point"] = "P1";
+  s["observations"][0]["point"] = "P2";
+  write(d / "two_points.json", s.dump());
+  EXPECT_EQ(run("solve " + (d / "two_points.json").string()).exit_code, 1);
+  EXPECT_EQ(run("solve " + (d / "session.json").string() + " --noise 0,0.1,0.02").exit_code, 2);
+  fs::remove_all(d);
+}
+
+TEST(Cli, HelpHasExamples) {
+  for (const char* sub : {"solve", "simulate"}) {
+    const CliRun r = run(std::string(sub) + " --help");
+    EXPECT_EQ(r.exit_code, 0) << sub;
+    EXPECT_NE(r.out.find("Example"), std::string::npos) << sub;
+  }
+}
