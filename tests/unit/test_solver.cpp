@@ -5,6 +5,7 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <fstream>
 #include <random>
 
 using namespace cellalign;
@@ -191,4 +192,23 @@ TEST(Solver, ResultDocumentHasContractFields) {
   EXPECT_NEAR(s.rms_px, r.rms_px, 1e-12);
   ASSERT_EQ(s.observations.size(), p.observations.size());
   EXPECT_NEAR(s.base_from_workpiece_kuka.a, r.base_from_workpiece_kuka.a, 1e-12);
+}
+
+TEST(Solver, PaperDataFileSolvesToTheReferenceFrame) {
+  // tests/data/paper_session.json: Tables 1 and 4 with the paper's camera; pixels are the
+  // reference frame seen through the simulator's hand-eye, rounded to 0.001 px.
+  std::ifstream file(std::string(CELLALIGN_TEST_DATA) + "/paper_session.json");
+  ASSERT_TRUE(file);
+  const Session session = parse_session(nlohmann::json::parse(file));
+  const SolveProblem problem = solve_problem_from_session(session);
+  const Transform truth = paper_cell_geometry().base_from_workpiece;
+  for (SolveMethod m : {SolveMethod::robust, SolveMethod::paper}) {
+    SolveOptions o;
+    o.method = m;
+    const SolveReport r = solve_workpiece_pose(problem, o);
+    ASSERT_TRUE(r.ok()) << r.message;
+    EXPECT_LT(rotation_angle_between(r.base_from_workpiece.linear(), truth.linear()), 1e-6);
+    EXPECT_LT((r.base_from_workpiece.translation() - truth.translation()).norm(), 0.01);
+    EXPECT_LT(r.rms_px, 0.002);
+  }
 }
