@@ -950,7 +950,7 @@ TEST(PaperSession, Parses) {
   EXPECT_EQ(s.observations[5].point, 5u);
   EXPECT_EQ(s.camera.width, 2448);
   EXPECT_EQ(s.camera.fx, 7060.384);
-  EXPECT_TRUE(s.extra.contains("note"));
+  EXPECT_TRUE(s.extra.contains("provenance"));  // an unknown top-level key, kept
 }
 
 }  // namespace
