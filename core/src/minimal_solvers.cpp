@@ -103,32 +103,48 @@ Poly<D - 1> derivative(const Poly<D>& p) noexcept {
 // degree lower, down to a linear polynomial. Every root is found by safeguarded Newton, which
 // never leaves its bracket, so no root is lost to divergence and none is found twice.
 
-// The root of p in the bracket [a, b], where p(a) = fa and p(b) have opposite signs.
+// The root of p in the bracket [a, b], where fa = p(a) and fb = p(b) have opposite signs.
 template <std::size_t D>
-double bracketed_root(const Poly<D>& p, double a, double b, double fa) noexcept {
+double bracketed_root(const Poly<D>& p, double a, double b, double fa, double fb) noexcept {
   // Orient the bracket so that p(negative_end) < 0 < p(positive_end).
   double negative_end = fa < 0.0 ? a : b;
   double positive_end = fa < 0.0 ? b : a;
-  double x = 0.5 * (a + b);
+  // Start at the secant point: with the bracket already monotone it is usually far closer than
+  // the midpoint (the first bracket can be wide).
+#ifdef BR_ROOT
+  BR_ROOT(D);
+#endif
+  double x = a - fa * (b - a) / (fb - fa);
+  if (!((x - a) * (x - b) < 0.0)) x = 0.5 * (a + b);
   double step_before_last = std::abs(b - a);
   double last_step = step_before_last;
   for (int iteration = 0; iteration < 100; ++iteration) {
     const auto [f, df] = evaluate_with_derivative(p, x);
+#ifdef BR_COUNT
+    BR_COUNT(D);
+#endif
     if (f == 0.0) return x;
     (f < 0.0 ? negative_end : positive_end) = x;
     const double newton = x - f / df;
     // Bisect when Newton would leave the bracket (false also for NaN and infinity) or when it is
     // not converging fast: its step is not smaller than half the step before last.
     const bool inside = (newton - negative_end) * (newton - positive_end) < 0.0;
+    const bool bisect = !inside || std::abs(2.0 * f) > std::abs(step_before_last * df);
     step_before_last = last_step;
-    if (!inside || std::abs(2.0 * f) > std::abs(step_before_last * df)) {
+    if (bisect) {
+#ifdef BR_BIS
+      BR_BIS(D);
+#endif
       last_step = 0.5 * (positive_end - negative_end);
       x = negative_end + last_step;
     } else {
       last_step = f / df;
       x = newton;
     }
-    const double tolerance = 2.0 * kEpsilon * std::abs(x) + std::numeric_limits<double>::min();
+    // 1e-12 relative: near the root the rounding noise of p(x) makes the last Newton steps
+    // jitter well above machine epsilon, so a tighter test would only burn iterations. The
+    // roots of the derivatives need far less, and the octic's roots are polished afterwards.
+    const double tolerance = 1e-12 * std::abs(x) + std::numeric_limits<double>::min();
     if (std::abs(last_step) <= tolerance || std::abs(positive_end - negative_end) <= tolerance) return x;
   }
   return x;
@@ -152,7 +168,7 @@ int sign_changing_roots(const Poly<D>& p, double lo, double hi, std::array<doubl
     for (int i = 0; i <= num_critical; ++i) {
       const double b = i < num_critical ? critical[i] : hi;
       const double fb = evaluate(p, b);
-      if ((fa < 0.0) != (fb < 0.0)) roots[count++] = bracketed_root(p, a, b, fa);
+      if ((fa < 0.0) != (fb < 0.0)) roots[count++] = bracketed_root(p, a, b, fa, fb);
       a = b;
       fa = fb;
     }
@@ -174,8 +190,13 @@ int root_candidates(const Poly<D>& p, double lo, double hi, std::array<double, 2
   for (int i = 0; i <= num_critical; ++i) {
     const double b = i < num_critical ? critical[i] : hi;
     const double fb = evaluate(p, b);
-    if ((fa < 0.0) != (fb < 0.0)) out[count++] = bracketed_root(p, a, b, fa);
-    if (i < num_critical && std::abs(fb) <= 1e-9 * evaluate_magnitude(p, b)) out[count++] = b;
+    if ((fa < 0.0) != (fb < 0.0)) out[count++] = bracketed_root(p, a, b, fa, fb);
+    if (i < num_critical && std::abs(fb) <= 1e-11 * evaluate_magnitude(p, b)) {
+#ifdef NC_COUNT
+      NC_COUNT;
+#endif
+      out[count++] = b;
+    }
     a = b;
     fa = fb;
   }
@@ -223,31 +244,42 @@ Eigen::Vector3d gp3p_residuals(const Gp3pSystem& s, const Eigen::Vector3d& l) no
 
 // Newton on the square system e(l) = 0 (Gauss-Newton for three equations in three unknowns):
 // de_ij/dl_i = 2 (X_i - X_j).d_i, de_ij/dl_j = -2 (X_i - X_j).d_j. The back-substituted depths
-// carry the rounding of the octic's construction; usually one or two steps bring them to machine
+// carry the rounding of the octic's construction; usually one step brings them to machine
 // precision. Near a solution where two roots almost merge, or where a ray almost touches the
 // sphere it is constrained to, the start can be off by 1e-3 while the residual is already 1e-6,
 // and a full step can overshoot: the step is halved until |e|^2 decreases (the Newton direction
-// always descends |e|^2), and more iterations are allowed. Returns the largest |residual|; l is
-// left at the best iterate.
+// always descends |e|^2), and more iterations are allowed. It stops at the rounding floor of the
+// residuals (a few ulps of |X_i - X_j|^2 + D_ij^2) or when the step no longer changes l.
+// Returns the largest |residual|; l is left at the best iterate.
 double polish_depths(const Gp3pSystem& s, Eigen::Vector3d& l) noexcept {
   Eigen::Vector3d r = gp3p_residuals(s, l);
   double merit = r.squaredNorm();
   if (!std::isfinite(merit)) return std::numeric_limits<double>::infinity();
-  for (int iteration = 0; iteration < 20 && r.cwiseAbs().maxCoeff() > 1e-15; ++iteration) {
+  for (int iteration = 0; iteration < 20; ++iteration) {
     Eigen::Matrix3d jacobian = Eigen::Matrix3d::Zero();
+    double floor = 0.0;
     for (int e = 0; e < 3; ++e) {
       const auto [i, j] = kPairs[e];
       const Eigen::Vector3d diff = s.origin[i] + l[i] * s.direction[i] - s.origin[j] - l[j] * s.direction[j];
       jacobian(e, i) = 2.0 * diff.dot(s.direction[i]);
       jacobian(e, j) = -2.0 * diff.dot(s.direction[j]);
+      floor = std::max(floor, 8.0 * kEpsilon * (diff.squaredNorm() + s.squared_distance[e]));
     }
+    if (r.cwiseAbs().maxCoeff() <= floor) break;
+#ifdef PL_COUNT
+    PL_COUNT;
+#endif
     const Eigen::Vector3d step = jacobian.partialPivLu().solve(r);
     if (!step.allFinite()) break;  // singular Jacobian
+    if (step.cwiseAbs().maxCoeff() <= 4.0 * kEpsilon * l.cwiseAbs().maxCoeff()) break;
     bool improved = false;
     double fraction = 1.0;
-    for (int halving = 0; halving < 40 && !improved; ++halving, fraction *= 0.5) {
+    for (int halving = 0; halving < 30 && !improved; ++halving, fraction *= 0.5) {
       const Eigen::Vector3d candidate = l - fraction * step;
       const Eigen::Vector3d r_candidate = gp3p_residuals(s, candidate);
+#ifdef HV_COUNT
+      HV_COUNT;
+#endif
       const double candidate_merit = r_candidate.squaredNorm();
       if (candidate_merit < merit) {
         l = candidate;
@@ -256,7 +288,7 @@ double polish_depths(const Gp3pSystem& s, Eigen::Vector3d& l) noexcept {
         improved = true;
       }
     }
-    if (!improved) break;  // at the rounding floor
+    if (!improved) break;
   }
   return r.cwiseAbs().maxCoeff();
 }
@@ -344,20 +376,38 @@ int solve_generalized_p3p(const std::array<Ray, 3>& rays, const std::array<Eigen
   const Poly<5> bf_ce = B2 * qf - C2 * qe;
   const Poly<8> octic = af_cd * af_cd - ae_bd * bf_ce;
 
-  // Positive depths only. Cauchy's bound 1 + max |c_i / c_8| contains every root; depths beyond
-  // kMaxDepth mean-sides (kilometres in a cell) are solutions at infinity of (nearly) parallel
-  // rays, not poses.
+  // Search interval for l1. X2 lies on line 2 at distance D12 from X1 = l1 d1 (o1 = 0), so the
+  // distance of X1 to line 2 is at most D12: with P2 = I - d2 d2^T,
+  //   |P2 (l1 d1 - o2)|^2 <= D12^2  <=>  a l1^2 - 2 b l1 + c <= 0,
+  //   a = |P2 d1|^2, b = (P2 d1).(P2 o2), c = |P2 o2|^2 - D12^2,
+  // an interval for every real solution; likewise with ray 3. Both are exact, so nothing is lost,
+  // and they keep the root search short (the octic also has large roots, the solutions at
+  // infinity of nearly parallel rays). Depths must be positive, and depths beyond kMaxDepth mean
+  // sides (kilometres in a cell) are not poses. A small margin covers rounding at the ends.
   constexpr double kMaxDepth = 1e3;
-  double bound = kMaxDepth;
-  if (octic.c[8] != 0.0) {
-    double ratio = 0.0;
-    for (std::size_t i = 0; i < 8; ++i) ratio = std::max(ratio, std::abs(octic.c[i] / octic.c[8]));
-    bound = std::min(bound, 1.0 + ratio);
+  double lo = 0.0;
+  double hi = kMaxDepth;
+  for (int j = 1; j < 3; ++j) {
+    const Eigen::Vector3d pd = d[0] - d[j] * d[j].dot(d[0]);
+    const Eigen::Vector3d po = o[j] - d[j] * d[j].dot(o[j]);
+    const double a = pd.squaredNorm();
+    if (!(a > 1e-12)) continue;  // (nearly) parallel rays: no useful bound from this pair
+    const double b = pd.dot(po);
+    const double c = po.squaredNorm() - s.squared_distance[j - 1];
+    const double root_disc = std::sqrt(std::max(b * b - a * c, 0.0));
+    const double q = b + std::copysign(root_disc, b);  // roots q / a and c / q, without cancellation
+    const double r1 = q / a;
+    const double r2 = q != 0.0 ? c / q : r1;
+    lo = std::max(lo, std::min(r1, r2));
+    hi = std::min(hi, std::max(r1, r2));
   }
+  lo = std::max(0.0, lo - 1e-6 * (1.0 + std::abs(lo)));
+  hi = hi + 1e-6 * (1.0 + std::abs(hi));
+  if (!(lo < hi)) return 0;
   std::array<double, 16> l1_candidates{};
-  const int num_l1 = root_candidates(octic, 0.0, bound, l1_candidates);
+  const int num_l1 = root_candidates(octic, lo, hi, l1_candidates);
 #ifdef GP3P_DEBUG
-  GP3P_DEBUG(octic, bound, num_l1, l1_candidates, s);
+  GP3P_DEBUG(octic, hi, num_l1, l1_candidates, s);
 #endif
 
   // Back-substitution, polishing and verification. Each l1 gives l2 from the common-root formula
@@ -398,6 +448,9 @@ int solve_generalized_p3p(const std::array<Ray, 3>& rays, const std::array<Eigen
     const Eigen::Vector3d start(l1, l2, l3);
     if (!start.allFinite()) return false;
     Eigen::Vector3d l = start;
+#ifdef ST_COUNT
+    ST_COUNT;
+#endif
     const double residual = polish_depths(s, l);
 #ifdef GP3P_DEBUG
     if (g_print) std::cout << " start " << l1 << " " << l2 << " " << l3 << " -> " << l.transpose() << " res " << residual << "\n";
@@ -420,6 +473,9 @@ int solve_generalized_p3p(const std::array<Ray, 3>& rays, const std::array<Eigen
           polish_and_record(l1, l2, -(evaluate(beta, l1) * l2 + evaluate(delta, l1)) / den3))
         continue;
     }
+#ifdef FB_COUNT
+    FB_COUNT;
+#endif
     std::array<double, 2> l2{};
     std::array<double, 2> l3{};
     const int n2 = quadratic_root_starts(b2, evaluate(C2, l1), l2);

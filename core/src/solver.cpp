@@ -378,6 +378,10 @@ RansacResult lo_ransac(const SolveProblem& problem, const std::vector<Prepared>&
                                           problem.points[prep[c].point]},
                                          solutions);
     for (int s = 0; s < ns; ++s) consider(solutions[static_cast<std::size_t>(s)]);
+    // A hypothesis that every observation agrees with ends the search: a wrong branch cannot
+    // explain all rays within the noise. Otherwise sample at least the minimum, then as many as
+    // the inlier ratio asks for the confidence.
+    if (result.found && result.best.inliers.size() == count) break;
     if (result.found && it + 1 >= options.ransac_min_iterations) {
       const double w = static_cast<double>(result.best.inliers.size()) / static_cast<double>(count);
       const double w3 = w * w * w;
