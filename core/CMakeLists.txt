@@ -14,4 +14,4 @@ file(GLOB CELLALIGN_SIM_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/si
 add_library(cellalign_sim STATIC ${CELLALIGN_SIM_SOURCES})
 add_library(cellalign::sim ALIAS cellalign_sim)
 target_include_directories(cellalign_sim PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
-target_link_libraries(cellalign_sim PUBLIC cellalign_core PRIVATE cellalign_warnings)
+target_link_libraries(cellalign_sim PUBLIC cellalign_core PRIVATE opencv_core opencv_imgproc cellalign_warnings)
