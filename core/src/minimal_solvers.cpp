@@ -89,6 +89,18 @@ Poly<A> operator*(double s, const Poly<A>& p) noexcept {
   return r;
 }
 
+// p(m + h t) as a polynomial in t, by Horner's scheme on polynomials: r <- r (m + h t) + c_i.
+template <std::size_t D>
+Poly<D> substitute_affine(const Poly<D>& p, double m, double h) noexcept {
+  Poly<D> r;
+  r.c[0] = p.c[D];
+  for (std::size_t i = D; i-- > 0;) {
+    for (std::size_t k = D; k > 0; --k) r.c[k] = r.c[k] * m + r.c[k - 1] * h;  // descending: old c[k-1]
+    r.c[0] = r.c[0] * m + p.c[i];
+  }
+  return r;
+}
+
 template <std::size_t D>
 Poly<D - 1> derivative(const Poly<D>& p) noexcept {
   Poly<D - 1> r;
@@ -111,18 +123,12 @@ double bracketed_root(const Poly<D>& p, double a, double b, double fa, double fb
   double positive_end = fa < 0.0 ? b : a;
   // Start at the secant point: with the bracket already monotone it is usually far closer than
   // the midpoint (the first bracket can be wide).
-#ifdef BR_ROOT
-  BR_ROOT(D);
-#endif
   double x = a - fa * (b - a) / (fb - fa);
   if (!((x - a) * (x - b) < 0.0)) x = 0.5 * (a + b);
   double step_before_last = std::abs(b - a);
   double last_step = step_before_last;
   for (int iteration = 0; iteration < 100; ++iteration) {
     const auto [f, df] = evaluate_with_derivative(p, x);
-#ifdef BR_COUNT
-    BR_COUNT(D);
-#endif
     if (f == 0.0) return x;
     (f < 0.0 ? negative_end : positive_end) = x;
     const double newton = x - f / df;
@@ -132,19 +138,17 @@ double bracketed_root(const Poly<D>& p, double a, double b, double fa, double fb
     const bool bisect = !inside || std::abs(2.0 * f) > std::abs(step_before_last * df);
     step_before_last = last_step;
     if (bisect) {
-#ifdef BR_BIS
-      BR_BIS(D);
-#endif
       last_step = 0.5 * (positive_end - negative_end);
       x = negative_end + last_step;
     } else {
       last_step = f / df;
       x = newton;
     }
-    // 1e-12 relative: near the root the rounding noise of p(x) makes the last Newton steps
-    // jitter well above machine epsilon, so a tighter test would only burn iterations. The
-    // roots of the derivatives need far less, and the octic's roots are polished afterwards.
-    const double tolerance = 1e-12 * std::abs(x) + std::numeric_limits<double>::min();
+    // 1e-12 (absolute for |x| < 1, the octic's variable lives in [-1, 1]): near the root the
+    // rounding noise of p(x) makes the last Newton steps jitter well above machine epsilon, so a
+    // tighter test would only burn iterations. The roots of the derivatives need far less, and
+    // the octic's roots are polished afterwards.
+    const double tolerance = 1e-12 * (1.0 + std::abs(x));
     if (std::abs(last_step) <= tolerance || std::abs(positive_end - negative_end) <= tolerance) return x;
   }
   return x;
@@ -178,10 +182,13 @@ int sign_changing_roots(const Poly<D>& p, double lo, double hi, std::array<doubl
 
 // Root candidates of p in (lo, hi): the sign-changing roots, plus every extremum of p at which
 // |p| is within rounding of zero. The latter are (nearly) double roots, which a sign test cannot
-// see: a gP3P configuration close to the boundary where two solutions merge. The caller verifies
-// every candidate, so a spurious one costs only time.
-template <std::size_t D>
-int root_candidates(const Poly<D>& p, double lo, double hi, std::array<double, 2 * D>& out) noexcept {
+// see: a gP3P configuration close to the boundary where two solutions merge. rounding(x) is the
+// scale of the rounding error of p(x) (of its construction, not only of its evaluation: p comes
+// out of large, cancelling terms). The caller verifies every candidate, so a spurious one costs
+// only time.
+template <std::size_t D, typename Rounding>
+int root_candidates(const Poly<D>& p, double lo, double hi, const Rounding& rounding,
+                    std::array<double, 2 * D>& out) noexcept {
   std::array<double, D - 1> critical{};
   const int num_critical = sign_changing_roots(derivative(p), lo, hi, critical);
   int count = 0;
@@ -191,12 +198,7 @@ int root_candidates(const Poly<D>& p, double lo, double hi, std::array<double, 2
     const double b = i < num_critical ? critical[i] : hi;
     const double fb = evaluate(p, b);
     if ((fa < 0.0) != (fb < 0.0)) out[count++] = bracketed_root(p, a, b, fa, fb);
-    if (i < num_critical && std::abs(fb) <= 1e-11 * evaluate_magnitude(p, b)) {
-#ifdef NC_COUNT
-      NC_COUNT;
-#endif
-      out[count++] = b;
-    }
+    if (i < num_critical && std::abs(fb) <= 1e-11 * rounding(b)) out[count++] = b;
     a = b;
     fa = fb;
   }
@@ -266,9 +268,6 @@ double polish_depths(const Gp3pSystem& s, Eigen::Vector3d& l) noexcept {
       floor = std::max(floor, 8.0 * kEpsilon * (diff.squaredNorm() + s.squared_distance[e]));
     }
     if (r.cwiseAbs().maxCoeff() <= floor) break;
-#ifdef PL_COUNT
-    PL_COUNT;
-#endif
     const Eigen::Vector3d step = jacobian.partialPivLu().solve(r);
     if (!step.allFinite()) break;  // singular Jacobian
     if (step.cwiseAbs().maxCoeff() <= 4.0 * kEpsilon * l.cwiseAbs().maxCoeff()) break;
@@ -277,9 +276,6 @@ double polish_depths(const Gp3pSystem& s, Eigen::Vector3d& l) noexcept {
     for (int halving = 0; halving < 30 && !improved; ++halving, fraction *= 0.5) {
       const Eigen::Vector3d candidate = l - fraction * step;
       const Eigen::Vector3d r_candidate = gp3p_residuals(s, candidate);
-#ifdef HV_COUNT
-      HV_COUNT;
-#endif
       const double candidate_merit = r_candidate.squaredNorm();
       if (candidate_merit < merit) {
         l = candidate;
@@ -336,20 +332,58 @@ int solve_generalized_p3p(const std::array<Ray, 3>& rays, const std::array<Eigen
   }
   for (int e = 0; e < 3; ++e) s.squared_distance[e] = (distance[e] * inv_scale) * (distance[e] * inv_scale);
 
+  // Search interval for l1. X2 lies on line 2 at distance D12 from X1 = l1 d1 (o1 = 0), so the
+  // distance of X1 to line 2 is at most D12: with P2 = I - d2 d2^T,
+  //   |P2 (l1 d1 - o2)|^2 <= D12^2  <=>  a l1^2 - 2 b l1 + c <= 0,
+  //   a = |P2 d1|^2, b = (P2 d1).(P2 o2), c = |P2 o2|^2 - D12^2,
+  // an interval for every real solution; likewise with ray 3. Both are exact, so nothing is lost,
+  // and they keep the root search short (the octic also has large roots, the solutions at
+  // infinity of nearly parallel rays). Depths must be positive, and depths beyond kMaxDepth mean
+  // sides (kilometres in a cell) are not poses. A small margin covers rounding at the ends.
+  const std::array<Eigen::Vector3d, 3>& o = s.origin;
+  const std::array<Eigen::Vector3d, 3>& d = s.direction;
+  constexpr double kMaxDepth = 1e3;
+  double lo = 0.0;
+  double hi = kMaxDepth;
+  for (int j = 1; j < 3; ++j) {
+    const Eigen::Vector3d pd = d[0] - d[j] * d[j].dot(d[0]);
+    const Eigen::Vector3d po = o[j] - d[j] * d[j].dot(o[j]);
+    const double a = pd.squaredNorm();
+    if (!(a > 1e-12)) continue;  // (nearly) parallel rays: no useful bound from this pair
+    const double b = pd.dot(po);
+    const double c = po.squaredNorm() - s.squared_distance[j - 1];
+    const double root_disc = std::sqrt(std::max(b * b - a * c, 0.0));
+    const double q = b + std::copysign(root_disc, b);  // roots q / a and c / q, without cancellation
+    const double r1 = q / a;
+    const double r2 = q != 0.0 ? c / q : r1;
+    lo = std::max(lo, std::min(r1, r2));
+    hi = std::min(hi, std::max(r1, r2));
+  }
+  lo = std::max(0.0, lo - 1e-6 * (1.0 + std::abs(lo)));
+  hi = hi + 1e-6 * (1.0 + std::abs(hi));
+  if (!(lo < hi)) return 0;
+
+  // The octic is built in t with l1 = mid + half t, t in [-1, 1]. Its real roots often cluster
+  // (several solutions within a few per cent of each other, far from l1 = 0), and in the monomial
+  // basis around l1 = 0 such a cluster costs most of the digits; centred and scaled on the
+  // search interval it does not. Every polynomial in l1 below is therefore one in t.
+  const double mid = 0.5 * (lo + hi);
+  const double half = 0.5 * (hi - lo);
+
   // Expanding e_ij with b_ij = o_i - o_j and a_ij = d_i.d_j:
   //   l_i^2 + l_j^2 - 2 a_ij l_i l_j + 2 (d_i.b_ij) l_i - 2 (d_j.b_ij) l_j + |b_ij|^2 - D_ij^2 = 0.
   // Hiding l1, e12 and e13 are monic quadratics in l2 and l3:
   //   e12: l2^2 + B2 l2 + C2 = 0,  e13: l3^2 + B3 l3 + C3 = 0,
   //   B_j = -2 a_1j l1 - 2 d_j.b_1j,  C_j = l1^2 + 2 (d_1.b_1j) l1 + |b_1j|^2 - D_1j^2.
-  const std::array<Eigen::Vector3d, 3>& o = s.origin;
-  const std::array<Eigen::Vector3d, 3>& d = s.direction;
   const Eigen::Vector3d b12 = o[0] - o[1];
   const Eigen::Vector3d b13 = o[0] - o[2];
   const Eigen::Vector3d b23 = o[1] - o[2];
-  const Poly<1> B2{{-2.0 * d[1].dot(b12), -2.0 * d[0].dot(d[1])}};
-  const Poly<2> C2{{b12.squaredNorm() - s.squared_distance[0], 2.0 * d[0].dot(b12), 1.0}};
-  const Poly<1> B3{{-2.0 * d[2].dot(b13), -2.0 * d[0].dot(d[2])}};
-  const Poly<2> C3{{b13.squaredNorm() - s.squared_distance[1], 2.0 * d[0].dot(b13), 1.0}};
+  const Poly<1> B2 = substitute_affine(Poly<1>{{-2.0 * d[1].dot(b12), -2.0 * d[0].dot(d[1])}}, mid, half);
+  const Poly<2> C2 =
+      substitute_affine(Poly<2>{{b12.squaredNorm() - s.squared_distance[0], 2.0 * d[0].dot(b12), 1.0}}, mid, half);
+  const Poly<1> B3 = substitute_affine(Poly<1>{{-2.0 * d[2].dot(b13), -2.0 * d[0].dot(d[2])}}, mid, half);
+  const Poly<2> C3 =
+      substitute_affine(Poly<2>{{b13.squaredNorm() - s.squared_distance[1], 2.0 * d[0].dot(b13), 1.0}}, mid, half);
 
   // Replacing l2^2 = -B2 l2 - C2 and l3^2 = -B3 l3 - C3 in e23 leaves the bilinear relation
   //   alpha l2 l3 + beta l2 + gamma l3 + delta = 0,
@@ -376,39 +410,13 @@ int solve_generalized_p3p(const std::array<Ray, 3>& rays, const std::array<Eigen
   const Poly<5> bf_ce = B2 * qf - C2 * qe;
   const Poly<8> octic = af_cd * af_cd - ae_bd * bf_ce;
 
-  // Search interval for l1. X2 lies on line 2 at distance D12 from X1 = l1 d1 (o1 = 0), so the
-  // distance of X1 to line 2 is at most D12: with P2 = I - d2 d2^T,
-  //   |P2 (l1 d1 - o2)|^2 <= D12^2  <=>  a l1^2 - 2 b l1 + c <= 0,
-  //   a = |P2 d1|^2, b = (P2 d1).(P2 o2), c = |P2 o2|^2 - D12^2,
-  // an interval for every real solution; likewise with ray 3. Both are exact, so nothing is lost,
-  // and they keep the root search short (the octic also has large roots, the solutions at
-  // infinity of nearly parallel rays). Depths must be positive, and depths beyond kMaxDepth mean
-  // sides (kilometres in a cell) are not poses. A small margin covers rounding at the ends.
-  constexpr double kMaxDepth = 1e3;
-  double lo = 0.0;
-  double hi = kMaxDepth;
-  for (int j = 1; j < 3; ++j) {
-    const Eigen::Vector3d pd = d[0] - d[j] * d[j].dot(d[0]);
-    const Eigen::Vector3d po = o[j] - d[j] * d[j].dot(o[j]);
-    const double a = pd.squaredNorm();
-    if (!(a > 1e-12)) continue;  // (nearly) parallel rays: no useful bound from this pair
-    const double b = pd.dot(po);
-    const double c = po.squaredNorm() - s.squared_distance[j - 1];
-    const double root_disc = std::sqrt(std::max(b * b - a * c, 0.0));
-    const double q = b + std::copysign(root_disc, b);  // roots q / a and c / q, without cancellation
-    const double r1 = q / a;
-    const double r2 = q != 0.0 ? c / q : r1;
-    lo = std::max(lo, std::min(r1, r2));
-    hi = std::min(hi, std::max(r1, r2));
-  }
-  lo = std::max(0.0, lo - 1e-6 * (1.0 + std::abs(lo)));
-  hi = hi + 1e-6 * (1.0 + std::abs(hi));
-  if (!(lo < hi)) return 0;
-  std::array<double, 16> l1_candidates{};
-  const int num_l1 = root_candidates(octic, lo, hi, l1_candidates);
-#ifdef GP3P_DEBUG
-  GP3P_DEBUG(octic, hi, num_l1, l1_candidates, s);
-#endif
+  // The octic's rounding comes from the cancellation between its two terms.
+  const auto rounding = [&](double t) noexcept {
+    const double m = evaluate_magnitude(af_cd, t);
+    return m * m + evaluate_magnitude(ae_bd, t) * evaluate_magnitude(bf_ce, t);
+  };
+  std::array<double, 16> t_candidates{};
+  const int num_l1 = root_candidates(octic, -1.0, 1.0, rounding, t_candidates);
 
   // Back-substitution, polishing and verification. Each l1 gives l2 from the common-root formula
   // and l3 from the bilinear relation; Newton then polishes all three depths on e12, e13, e23, and
@@ -448,38 +456,30 @@ int solve_generalized_p3p(const std::array<Ray, 3>& rays, const std::array<Eigen
     const Eigen::Vector3d start(l1, l2, l3);
     if (!start.allFinite()) return false;
     Eigen::Vector3d l = start;
-#ifdef ST_COUNT
-    ST_COUNT;
-#endif
     const double residual = polish_depths(s, l);
-#ifdef GP3P_DEBUG
-    if (g_print) std::cout << " start " << l1 << " " << l2 << " " << l3 << " -> " << l.transpose() << " res " << residual << "\n";
-#endif
     if (!(residual <= kMaxResidual)) return false;
     if (l.minCoeff() > 0.0) record(l, residual);
     return (l - start).cwiseAbs().maxCoeff() <= 1e-5 * (1.0 + start.cwiseAbs().maxCoeff());
   };
   for (int r = 0; r < num_l1; ++r) {
-    const double l1 = l1_candidates[r];
-    const double b2 = evaluate(B2, l1);
-    const double dv = evaluate(qd, l1);
-    const double ev = evaluate(qe, l1);
+    const double t = t_candidates[r];
+    const double l1 = mid + half * t;
+    const double b2 = evaluate(B2, t);
+    const double dv = evaluate(qd, t);
+    const double ev = evaluate(qe, t);
     const double den2 = b2 * dv - ev;  // bd - ae with a = 1
     if (std::abs(den2) > 1e-7 * (std::abs(b2 * dv) + std::abs(ev))) {
-      const double l2 = evaluate(af_cd, l1) / den2;
-      const double gv = evaluate(gamma, l1);
+      const double l2 = evaluate(af_cd, t) / den2;
+      const double gv = evaluate(gamma, t);
       const double den3 = alpha * l2 + gv;
       if (std::abs(den3) > 1e-7 * (std::abs(alpha * l2) + std::abs(gv)) &&
-          polish_and_record(l1, l2, -(evaluate(beta, l1) * l2 + evaluate(delta, l1)) / den3))
+          polish_and_record(l1, l2, -(evaluate(beta, t) * l2 + evaluate(delta, t)) / den3))
         continue;
     }
-#ifdef FB_COUNT
-    FB_COUNT;
-#endif
     std::array<double, 2> l2{};
     std::array<double, 2> l3{};
-    const int n2 = quadratic_root_starts(b2, evaluate(C2, l1), l2);
-    const int n3 = quadratic_root_starts(evaluate(B3, l1), evaluate(C3, l1), l3);
+    const int n2 = quadratic_root_starts(b2, evaluate(C2, t), l2);
+    const int n3 = quadratic_root_starts(evaluate(B3, t), evaluate(C3, t), l3);
     for (int i = 0; i < n2; ++i)
       for (int j = 0; j < n3; ++j) polish_and_record(l1, l2[i], l3[j]);
   }
