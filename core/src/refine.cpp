@@ -58,6 +58,11 @@ RefineResult refine_reprojection(const CameraModel& camera, std::span<const Refi
   result.base_from_workpiece = initial;
   if (observations.empty()) return result;
 
+  // A point behind a camera at the start cannot be evaluated; say so instead of letting the
+  // minimizer fail (and log) on its first step.
+  for (const RefineObservation& obs : observations)
+    if (!((obs.camera_from_base * (initial * obs.point_workpiece)).z() > 1e-9)) return result;
+
   double delta[6] = {0, 0, 0, 0, 0, 0};
   ceres::Problem::Options problem_options;
   problem_options.enable_fast_removal = false;
