@@ -103,3 +103,24 @@ TEST(Cli, HelpHasExamples) {
     EXPECT_NE(r.out.find("Example"), std::string::npos) << sub;
   }
 }
+
+TEST(Cli, SimulateFromGeometryFileMatchesBuiltInCell) {
+  const fs::path a = temp_dir("geo_a"), b = temp_dir("geo_b");
+  ASSERT_EQ(run("simulate --out " + a.string() + " --seed 8 --images-per-point 2").exit_code, 0);
+  ASSERT_EQ(run("simulate --out " + b.string() + " --seed 8 --images-per-point 2 --geometry " +
+                std::string(CELLALIGN_TEST_DATA) + "/paper_cell_geometry.json")
+                .exit_code,
+            0);
+  const auto sa = nlohmann::json::parse(std::ifstream(a / "session.json"));
+  const auto sb = nlohmann::json::parse(std::ifstream(b / "session.json"));
+  ASSERT_EQ(sa["observations"].size(), sb["observations"].size());
+  for (std::size_t k = 0; k < sa["observations"].size(); ++k)
+    for (int i = 0; i < 2; ++i)  // the hand-eye in the file is rounded to 1e-12
+      EXPECT_NEAR(sa["observations"][k]["pixel"][i].get<double>(), sb["observations"][k]["pixel"][i].get<double>(), 1e-6);
+  // A broken geometry file is bad input.
+  const fs::path bad = a / "bad_geometry.json";
+  write(bad, R"({"camera": {}})");
+  EXPECT_EQ(run("simulate --out " + b.string() + " --geometry " + bad.string()).exit_code, 2);
+  fs::remove_all(a);
+  fs::remove_all(b);
+}
