@@ -149,7 +149,7 @@ struct Linearized {
 };
 
 Linearized linearize(const SolveProblem& problem, const Prepared& p, const SolveObservation& obs,
-                     const Transform& base_from_workpiece, const NoiseModel& noise, const NoiseTerms& n) {
+                     const Transform& base_from_workpiece, const NoiseTerms& n) {
   Linearized out;
   const Eigen::Vector3d rp = base_from_workpiece.linear() * problem.points[obs.point];
   const Eigen::Vector3d x = rp + base_from_workpiece.translation();
@@ -165,7 +165,6 @@ Linearized linearize(const SolveProblem& problem, const Prepared& p, const Solve
   const Eigen::Matrix<double, 2, 3> j_pos = -d_flange * p.flange_from_base_r;
   out.covariance = n.pixel_var * Eigen::Matrix2d::Identity() + n.orientation_var * j_rot * j_rot.transpose() +
                    n.position_var * j_pos * j_pos.transpose();
-  (void)noise;
   out.covariance /= p.weight;
   const Eigen::LLT<Eigen::Matrix2d> llt(out.covariance);
   if (llt.info() != Eigen::Success) return out;
@@ -175,9 +174,9 @@ Linearized linearize(const SolveProblem& problem, const Prepared& p, const Solve
   return out;
 }
 
-// Chi-square quantile by the Wilson–Hilferty approximation (good to ~1 % for dof >= 2).
+// Chi-square quantile by the Wilson–Hilferty approximation (good to ~1 % for dof >= 2); the
+// normal quantile by bisection on erfc (called once per solve).
 double chi2_quantile(double dof, double p) {
-  // Inverse normal by Acklam's rational approximation is overkill here; bisection on erfc.
   double lo = -10, hi = 10;
   for (int i = 0; i < 100; ++i) {
     const double mid = 0.5 * (lo + hi);
@@ -454,10 +453,10 @@ detail::RefineResult refine_subset(const SolveProblem& problem, const std::vecto
 }
 
 void linearize_all(const SolveProblem& problem, const std::vector<Prepared>& prep, const Transform& t,
-                   const SolveOptions& options, const NoiseTerms& n, std::vector<Linearized>& lin) {
+                   const NoiseTerms& n, std::vector<Linearized>& lin) {
   lin.resize(prep.size());
   for (std::size_t k = 0; k < prep.size(); ++k)
-    lin[k] = linearize(problem, prep[k], problem.observations[k], t, options.noise, n);
+    lin[k] = linearize(problem, prep[k], problem.observations[k], t, n);
 }
 
 double worst_three_sigma(const Matrix6d& cov, const Transform& t, const std::vector<Eigen::Vector3d>& points) {
@@ -488,7 +487,6 @@ PointResult point_result(const std::string& id, const Eigen::Vector3d& p, const 
 // Covariance of KUKA x y z a b c by central differences of the conversion.
 Vector6d kuka_sigma(const Transform& t, const Matrix6d& cov) {
   Eigen::Matrix<double, 6, 6> j;
-  const KukaPose k0 = kuka_from_transform(t);
   for (int i = 0; i < 6; ++i) {
     const double h = i < 3 ? 1e-7 : 1e-5;
     Vector6d d = Vector6d::Zero();
@@ -504,7 +502,6 @@ Vector6d kuka_sigma(const Transform& t, const Matrix6d& cov) {
     j(4, i) = wrap_degrees(kp.b - km.b) / (2 * h);
     j(5, i) = wrap_degrees(kp.c - km.c) / (2 * h);
   }
-  (void)k0;
   const Matrix6d c = j * cov * j.transpose();
   return c.diagonal().cwiseMax(0.0).cwiseSqrt();
 }
@@ -631,7 +628,7 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
     }
     const auto initial = solve_paper_linear(linear);
     if (!initial) return fail(report, SolveStatus::degenerate_geometry, "the paper's linear system is rank deficient");
-    linearize_all(problem, prep, *initial, options, n, lin);
+    linearize_all(problem, prep, *initial, n, lin);
     detail::RefineResult r = refine_subset(problem, prep, lin, all, *initial, false);
     report.stats.refine_iterations += r.iterations;
     pose = r.base_from_workpiece;
@@ -641,7 +638,7 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
     for (const Prepared& p : prep) several |= ++per_point[p.point] >= 2;
     const double keep = options.trim_keep_fraction.value_or(0.8);
     if (several && keep < 1.0) {
-      linearize_all(problem, prep, pose, options, n, lin);
+      linearize_all(problem, prep, pose, n, lin);
       used = trim_by_paper_score(prep, lin, all, keep, options.trim_score);
       r = refine_subset(problem, prep, lin, used, pose, false);
       report.stats.refine_iterations += r.iterations;
@@ -649,7 +646,7 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       for (std::size_t k2 : all)
         if (!std::binary_search(used.begin(), used.end(), k2)) reasons[k2] = "trimmed: outside the kept fraction (the paper's fixed trim)";
     }
-    linearize_all(problem, prep, pose, options, n, lin);
+    linearize_all(problem, prep, pose, n, lin);
   } else {
     const RansacResult ransac = lo_ransac(problem, prep, options, n, threshold2);
     report.stats.ransac_iterations = ransac.iterations;
@@ -662,11 +659,11 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
     used = ransac.best.inliers;
     std::set<std::size_t> removed;
     for (int round = 0; round < static_cast<int>(2 * count + 2); ++round) {
-      linearize_all(problem, prep, pose, options, n, lin);
+      linearize_all(problem, prep, pose, n, lin);
       const detail::RefineResult r = refine_subset(problem, prep, lin, used, pose, true);
       report.stats.refine_iterations += r.iterations;
       if (r.usable) pose = r.base_from_workpiece;
-      linearize_all(problem, prep, pose, options, n, lin);
+      linearize_all(problem, prep, pose, n, lin);
       // The test statistic is the studentized residual (leave-one-out predictive residual):
       // a high-leverage good observation has a small residual in the fit that includes it and a
       // large one in the fit that leaves it out, so neither residual alone is fair.
@@ -711,7 +708,7 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       used = kept;
       const detail::RefineResult r = refine_subset(problem, prep, lin, used, pose, true);
       if (r.usable) pose = r.base_from_workpiece;
-      linearize_all(problem, prep, pose, options, n, lin);
+      linearize_all(problem, prep, pose, n, lin);
     }
   }
 
@@ -836,7 +833,7 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       SolveObservation o;
       o.point = j;
       o.pixel = pixel_from_normalized(problem.camera, Eigen::Vector2d::Zero());
-      const Linearized l = linearize(problem, p, o, pose, options.noise, n);
+      const Linearized l = linearize(problem, p, o, pose, n);
       if (!l.valid) continue;
       const Eigen::Matrix<double, 2, 6> wj = l.whitening * l.jacobian;
       Matrix6d cov_after = (info + wj.transpose() * wj).inverse();
