@@ -118,6 +118,18 @@ bool exact_ray(const CameraModel& camera, const Eigen::Vector2d& pixel, const Ei
   return r.converged;
 }
 
+// floor() through a truncating conversion: without SSE4.1 std::floor is a library call, and the
+// texture takes six per pixel. Valid for |t| < 2^63, which plate coordinates keep far within.
+struct LatticePoint {
+  std::int64_t index;
+  double fraction;  // in [0, 1)
+};
+LatticePoint lattice(double t) noexcept {
+  auto i = static_cast<std::int64_t>(t);
+  if (static_cast<double>(i) > t) --i;
+  return {i, t - static_cast<double>(i)};
+}
+
 // Brushed metal: fine streaks across the brushing direction whose strength varies along it,
 // coarser streaks, and a faint large-scale mottle. Built from hashed lattice values (linear
 // interpolation), tiled with periods far larger than the field of view. Features are a few
@@ -142,7 +154,7 @@ class BrushedTexture {
     const double strength = 0.5 + 0.5 * lerp2<kModulationSide>(modulation_, along * (1.0 / 3.0), across * (1.0 / 0.6));
     const double coarse = lerp1(coarse_, across * (1.0 / 0.2));
     const double mottle = lerp2<kMottleSide>(mottle_, along * 0.25, across * 0.25);
-    // Weights give a standard deviation of about `amplitude_` grey levels.
+    // The mix has a standard deviation of about 0.75 amplitude_ (measured over a frame).
     return amplitude_ * (2.2 * streak * strength + 0.9 * coarse + 0.6 * mottle);
   }
 
@@ -161,27 +173,27 @@ class BrushedTexture {
 
   template <std::size_t N>
   static double lerp1(const std::array<float, N>& table, double t) noexcept {
-    const double f = std::floor(t);
+    constexpr auto mask = static_cast<std::uint32_t>(N - 1);
+    const LatticePoint l = lattice(t);
     // Two's-complement wrap of negative lattice indices: N is a power of two.
-    const auto i = static_cast<std::uint32_t>(static_cast<std::int64_t>(f)) & static_cast<std::uint32_t>(N - 1);
-    const double w = t - f;
+    const auto i = static_cast<std::uint32_t>(l.index) & mask;
     const double a = static_cast<double>(table[i]);
-    const double b = static_cast<double>(table[(i + 1U) & static_cast<std::uint32_t>(N - 1)]);
-    return a + w * (b - a);
+    const double b = static_cast<double>(table[(i + 1U) & mask]);
+    return a + l.fraction * (b - a);
   }
 
   // The side is a template parameter so the index masks are constants (and visibly in bounds).
   template <std::uint32_t Side>
   static double lerp2(const std::array<float, static_cast<std::size_t>(Side) * Side>& table, double s, double t) noexcept {
     constexpr std::uint32_t mask = Side - 1U;
-    const double fs = std::floor(s);
-    const double ft = std::floor(t);
-    const auto i0 = static_cast<std::uint32_t>(static_cast<std::int64_t>(fs)) & mask;
-    const auto j0 = static_cast<std::uint32_t>(static_cast<std::int64_t>(ft)) & mask;
+    const LatticePoint ls = lattice(s);
+    const LatticePoint lt = lattice(t);
+    const auto i0 = static_cast<std::uint32_t>(ls.index) & mask;
+    const auto j0 = static_cast<std::uint32_t>(lt.index) & mask;
     const std::uint32_t i1 = (i0 + 1U) & mask;
     const std::uint32_t j1 = (j0 + 1U) & mask;
-    const double ws = s - fs;
-    const double wt = t - ft;
+    const double ws = ls.fraction;
+    const double wt = lt.fraction;
     const double a = static_cast<double>(table[j0 * Side + i0]);
     const double b = static_cast<double>(table[j0 * Side + i1]);
     const double c = static_cast<double>(table[j1 * Side + i0]);
@@ -457,6 +469,7 @@ cv::Mat render_radiance(const RenderScene& scene) {
   const std::vector<double> scales = cell_scales(grid, plane);
   const LightField light = light_field(scene);
   std::unique_ptr<const BrushedTexture> texture;
+  // A standard deviation of ~1.5 % of the plate grey: 2.5 levels at 170, "a few grey levels".
   if (scene.texture) texture = std::make_unique<const BrushedTexture>(sub_seed(scene.seed, 1), 0.02 * scene.background_grey);
 
   const int n = scene.supersample;

@@ -3,6 +3,7 @@
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <stdexcept>
 #include <string>
@@ -201,6 +202,19 @@ TEST(Render, SixteenBitIsTheEightBitScaleTimes257) {
   // Both quantize the same float image: 8 bit to the nearest level, 16 bit 257 times finer.
   EXPECT_LE(worst, 0.5 + 1.0 / 257.0);
   EXPECT_GT(brightest, 255.0);
+
+  // Out-of-range radiance clamps at both ends, at either depth.
+  make_clean(s);
+  s.background_grey = 400.0;
+  s.target_dark_grey = -50.0;
+  for (const int bytes : {1, 2}) {
+    s.bytes_per_pixel = bytes;
+    const RenderedFrame c = render_frame(s);
+    EXPECT_DOUBLE_EQ(grey(c, 0, 0), 255.0);
+    const int u = static_cast<int>(std::lround(c.true_centre_px.x()));
+    const int v = static_cast<int>(std::lround(c.true_centre_px.y()));
+    EXPECT_DOUBLE_EQ(grey(c, u, v), 0.0);
+  }
 }
 
 // Intensity centroid of the dark disc on a clean plate (weights: dark fraction).
@@ -283,6 +297,82 @@ TEST(Render, TiltedHoleShowsTheBoreWallOnTheFarSide) {
   EXPECT_GT(tilted, 2000);
   const Eigen::Vector2d far_dir(std::cos(deg_to_rad(azimuth)), std::sin(deg_to_rad(azimuth)));
   EXPECT_GT(centroid.normalized().dot(far_dir), 0.9) << "wall centroid offset " << centroid.transpose();
+}
+
+// Brute force: every pixel of a window supersampled with rays from undistort_pixel, the hole's
+// bore found by intersecting the ray with the cylinder (the renderer maps the bottom instead).
+// Layering as documented: target over distractor circles over scratches over the plate.
+double reference_grey(const RenderScene& s, const Eigen::Vector2d& pixel) {
+  const Transform target_from_camera = s.camera_from_target.inverse();
+  const Eigen::Vector3d c = target_from_camera.translation();
+  const Eigen::Vector2d xy = undistort_pixel(s.camera, pixel).normalized;
+  const Eigen::Vector3d d = target_from_camera.linear() * Eigen::Vector3d(xy.x(), xy.y(), 1.0);
+  const Eigen::Vector2d p = (c + (-c.z() / d.z()) * d).head<2>();
+  const std::vector<double>& radii = s.target.edge_radii_mm;
+  if (s.target.kind == TargetModel::Kind::hole) {
+    const double r = radii[0];
+    if (p.norm() < r) {
+      // Far root of |c.xy + t d.xy| = r: where the ray leaves the bore.
+      const double a = d.head<2>().squaredNorm();
+      const double b = 2.0 * c.head<2>().dot(d.head<2>());
+      const double cc = c.head<2>().squaredNorm() - r * r;
+      const double t = (-b + std::sqrt(b * b - 4.0 * a * cc)) / (2.0 * a);
+      const double z_exit = c.z() + t * d.z();
+      return z_exit > -s.target.plate_thickness_mm ? 0.5 * (s.background_grey + s.target_dark_grey) : s.target_dark_grey;
+    }
+  } else {
+    int inside = 0;
+    for (const double r : radii) inside += p.norm() < r ? 1 : 0;
+    if (inside > 0) return inside % 2 == 1 ? s.target_dark_grey : s.target_light_grey;
+  }
+  for (auto it = s.distractor_circles.rbegin(); it != s.distractor_circles.rend(); ++it) {
+    if ((p - Eigen::Vector2d(it->x, it->y)).norm() < it->radius) return it->grey;
+  }
+  for (auto it = s.scratches.rbegin(); it != s.scratches.rend(); ++it) {
+    const Eigen::Vector2d a(it->x0, it->y0);
+    const Eigen::Vector2d b(it->x1, it->y1);
+    const double t = std::clamp((p - a).dot(b - a) / (b - a).squaredNorm(), 0.0, 1.0);
+    if ((p - (a + t * (b - a))).norm() < 0.5 * it->width) return it->grey;
+  }
+  return s.background_grey;
+}
+
+TEST(Render, AdaptiveSupersamplingMatchesBruteForce) {
+  RenderScene ring = paper_ring_scene(220.0, 25.0, 200.0, Eigen::Vector2d(330.0, 250.0), 9);
+  ring.camera = paper_crop_camera();
+  ring.camera_from_target = target_pose_at_pixel(ring.camera, 220.0, 25.0, 200.0, Eigen::Vector2d(330.0, 250.0));
+  ring.distractor_circles.push_back({3.2, 0.5, 0.6, 60.0});
+  ring.scratches.push_back({-4.0, -3.6, 4.0, 2.5, 0.04, 110.0});  // ~1.3 px wide, under the target
+  RenderScene hole = paper_hole_scene(220.0, 30.0, 70.0, Eigen::Vector2d(300.0, 230.0), 9);
+  hole.camera = ring.camera;
+  hole.camera_from_target = target_pose_at_pixel(hole.camera, 220.0, 30.0, 70.0, Eigen::Vector2d(300.0, 230.0));
+  for (RenderScene s : {ring, hole}) {
+    make_clean(s);
+    s.bytes_per_pixel = 2;
+    const RenderedFrame f = render_frame(s);
+    const int n = s.supersample;
+    double worst = 0.0;
+    int edge_pixels = 0;
+    const int u0 = static_cast<int>(f.true_centre_px.x());
+    const int v0 = static_cast<int>(f.true_centre_px.y());
+    for (int v = v0 - 125; v <= v0 + 125; ++v) {
+      for (int u = u0 - 125; u <= u0 + 125; ++u) {
+        double sum = 0.0;
+        for (int j = 0; j < n; ++j) {
+          for (int i = 0; i < n; ++i) {
+            sum += reference_grey(s, Eigen::Vector2d(u + (i + 0.5) / n - 0.5, v + (j + 0.5) / n - 0.5));
+          }
+        }
+        const double expected = sum / (n * n);
+        const double got = grey(f, u, v);
+        edge_pixels += std::abs(expected - reference_grey(s, Eigen::Vector2d(u, v))) > 1e-9 ? 1 : 0;
+        worst = std::max(worst, std::abs(got - expected));
+      }
+    }
+    EXPECT_GT(edge_pixels, 500);
+    // 16-bit rounding only; one sample classified differently would cost several grey levels.
+    EXPECT_LT(worst, 0.01) << (s.target.kind == TargetModel::Kind::hole ? "hole" : "ring");
+  }
 }
 
 TEST(Render, DistractorsAndScratchesWithoutTheTarget) {
