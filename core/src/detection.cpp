@@ -1,0 +1,967 @@
+// Detector of the locating point: coarse blob search at reduced resolution, sub-pixel edges on
+// radial profiles at full resolution, robust ellipse fits in undistorted pixels, perspective
+// correction of the centre, and refusals with reasons.
+//
+// Pipeline (one frame):
+//  1. Validate the view and the options (any problem is bad_image with a reason).
+//  2. Coarse: area-average by f (1/4 for the usual size), subtract a robust local background
+//     (box mean of the pixels that are not themselves part of a blob), threshold the difference
+//     at half the minimum contrast in both polarities, take outer contours and gate them by size
+//     (expected radius fx r / distance), shape (ellipse fill, convexity, axis ratio >= cos 35 deg)
+//     and, for rings, the concentric structure (band means alternate at the model's radius
+//     ratios).
+//  3. Fine: gradient peaks along 1-px-spaced radial profiles from the coarse centre; edge points
+//     undistorted through the camera model; robust direct ellipse fits; a second pass of profiles
+//     along the fitted ellipses' normals (straight lines in undistorted pixels, sampled in the
+//     distorted image) and refits.
+//  4. Centre: rings from the concentric ellipses (their centres move linearly with r^2, the
+//     intercept at r = 0 is the image of the common centre); holes as the pole of the plane's
+//     vanishing line with respect to the ellipse; re-distorted into the frame's pixels.
+#include "cellalign/detection.hpp"
+
+#include <opencv2/core.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include <Eigen/Dense>
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <exception>
+#include <limits>
+#include <new>
+
+namespace cellalign {
+
+const char* to_string(DetectionStatus status) noexcept {
+  switch (status) {
+    case DetectionStatus::ok: return "ok";
+    case DetectionStatus::no_target: return "no_target";
+    case DetectionStatus::several_targets: return "several_targets";
+    case DetectionStatus::cut_by_border: return "cut_by_border";
+    case DetectionStatus::out_of_focus: return "out_of_focus";
+    case DetectionStatus::low_contrast: return "low_contrast";
+    case DetectionStatus::wrong_size: return "wrong_size";
+    case DetectionStatus::bad_image: return "bad_image";
+  }
+  return "unknown";
+}
+
+namespace {
+
+constexpr double kPi = 3.14159265358979323846;
+constexpr double kCos35 = 0.8191520442889918;
+// Scale of the formal centre sigma (2 rms^2 / N per axis) to the true RMS error, calibrated on
+// rendered frames (texture and blur make neighbouring edge points correlated, so the formal value
+// is optimistic), plus a floor for the residual systematic error of the edge model.
+constexpr double kSigmaScale = 2.0;
+constexpr double kSigmaFloorPx = 0.004;
+
+std::string fmt(double v, int digits = 3) {
+  char buf[64];
+  std::snprintf(buf, sizeof buf, "%.*f", digits, v);
+  return buf;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Conics and the direct ellipse fit.
+
+// A x^2 + B x y + C y^2 + D x + E y + F = 0.
+struct Conic {
+  double A = 0, B = 0, C = 0, D = 0, E = 0, F = 0;
+  Eigen::Matrix3d matrix() const {
+    Eigen::Matrix3d m;
+    m << A, B / 2, D / 2, B / 2, C, E / 2, D / 2, E / 2, F;
+    return m;
+  }
+  double value(const Eigen::Vector2d& p) const {
+    const double x = p.x(), y = p.y();
+    return A * x * x + B * x * y + C * y * y + D * x + E * y + F;
+  }
+  // First-order (Sampson) distance |F| / |grad F|: the geometric distance to first order.
+  double distance(const Eigen::Vector2d& p) const {
+    const double x = p.x(), y = p.y();
+    const double gx = 2 * A * x + B * y + D;
+    const double gy = B * x + 2 * C * y + E;
+    const double g = std::hypot(gx, gy);
+    return g > 0 ? value(p) / g : std::numeric_limits<double>::infinity();
+  }
+};
+
+// Halir & Flusser's numerically stable form of Fitzgibbon's direct least-squares ellipse fit
+// (minimise the algebraic distance subject to 4AC - B^2 = 1, which forces an ellipse). The points
+// are centred and scaled first so the scatter matrices are well conditioned.
+std::optional<Conic> fit_ellipse_direct(const std::vector<Eigen::Vector2d>& pts) {
+  const std::size_t n = pts.size();
+  if (n < 6) return std::nullopt;
+  Eigen::Vector2d mean = Eigen::Vector2d::Zero();
+  for (const auto& p : pts) mean += p;
+  mean /= static_cast<double>(n);
+  double s = 0;
+  for (const auto& p : pts) s += (p - mean).squaredNorm();
+  s = std::sqrt(s / static_cast<double>(n));
+  if (!(s > 0)) return std::nullopt;
+  Eigen::Matrix3d S1 = Eigen::Matrix3d::Zero(), S2 = Eigen::Matrix3d::Zero(), S3 = Eigen::Matrix3d::Zero();
+  for (const auto& p : pts) {
+    const double x = (p.x() - mean.x()) / s, y = (p.y() - mean.y()) / s;
+    const Eigen::Vector3d d1(x * x, x * y, y * y), d2(x, y, 1.0);
+    S1 += d1 * d1.transpose();
+    S2 += d1 * d2.transpose();
+    S3 += d2 * d2.transpose();
+  }
+  const Eigen::FullPivLU<Eigen::Matrix3d> lu(S3);
+  if (!lu.isInvertible()) return std::nullopt;
+  const Eigen::Matrix3d T = -lu.inverse() * S2.transpose();
+  const Eigen::Matrix3d M = S1 + S2 * T;
+  // Premultiply by the inverse of the constraint matrix [[0,0,2],[0,-1,0],[2,0,0]].
+  Eigen::Matrix3d Mc;
+  Mc.row(0) = M.row(2) / 2;
+  Mc.row(1) = -M.row(1);
+  Mc.row(2) = M.row(0) / 2;
+  const Eigen::EigenSolver<Eigen::Matrix3d> es(Mc);
+  if (es.info() != Eigen::Success) return std::nullopt;
+  int best = -1;
+  double best_cond = 0;
+  for (int i = 0; i < 3; ++i) {
+    const Eigen::Vector3d v = es.eigenvectors().col(i).real();
+    const double cond = 4 * v(0) * v(2) - v(1) * v(1);
+    if (cond > best_cond) {
+      best_cond = cond;
+      best = i;
+    }
+  }
+  if (best < 0) return std::nullopt;
+  const Eigen::Vector3d a1 = es.eigenvectors().col(best).real();
+  const Eigen::Vector3d a2 = T * a1;
+  // Undo the normalisation: x' = (x - mx)/s, y' = (y - my)/s.
+  const double a = a1(0), b = a1(1), c = a1(2), d = a2(0), e = a2(1), f = a2(2);
+  const double mx = mean.x(), my = mean.y(), s2 = s * s;
+  Conic k;
+  k.A = a / s2;
+  k.B = b / s2;
+  k.C = c / s2;
+  k.D = (-2 * a * mx - b * my) / s2 + d / s;
+  k.E = (-2 * c * my - b * mx) / s2 + e / s;
+  k.F = (a * mx * mx + b * mx * my + c * my * my) / s2 - (d * mx + e * my) / s + f;
+  return k;
+}
+
+std::optional<Ellipse> ellipse_from_conic(const Conic& k) {
+  const double det = 4 * k.A * k.C - k.B * k.B;
+  if (!(det > 0)) return std::nullopt;
+  Ellipse e;
+  e.centre = {(k.B * k.E - 2 * k.C * k.D) / det, (k.B * k.D - 2 * k.A * k.E) / det};
+  // Value at the centre; the quadratic part's eigenvalues give the semi-axes.
+  const double f0 = k.value(e.centre);
+  const Eigen::Matrix2d Q = (Eigen::Matrix2d() << k.A, k.B / 2, k.B / 2, k.C).finished();
+  const Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d> es(Q);
+  const double l0 = es.eigenvalues()(0), l1 = es.eigenvalues()(1);  // ascending
+  if (!(-f0 / l0 > 0) || !(-f0 / l1 > 0)) return std::nullopt;
+  e.semi_major = std::sqrt(-f0 / l0);
+  e.semi_minor = std::sqrt(-f0 / l1);
+  const Eigen::Vector2d major = es.eigenvectors().col(0);
+  e.angle_rad = std::atan2(major.y(), major.x());
+  if (!std::isfinite(e.semi_major) || !std::isfinite(e.centre.x()) || !std::isfinite(e.centre.y())) return std::nullopt;
+  return e;
+}
+
+struct RobustFit {
+  Conic conic;
+  Ellipse ellipse;
+  std::vector<Eigen::Vector2d> inliers;
+  double rms = 0;  // geometric residual RMS of the inliers, px
+  double inlier_fraction = 0;
+};
+
+// Fit, reject by geometric residual beyond 3 robust sigmas (MAD), refit; a few rounds.
+std::optional<RobustFit> robust_fit(const std::vector<Eigen::Vector2d>& pts, std::size_t min_points) {
+  if (pts.size() < std::max<std::size_t>(min_points, 6)) return std::nullopt;
+  std::vector<Eigen::Vector2d> cur = pts;
+  RobustFit out;
+  for (int round = 0; round < 4; ++round) {
+    const auto conic = fit_ellipse_direct(cur);
+    if (!conic) return std::nullopt;
+    std::vector<double> res(pts.size());
+    for (std::size_t i = 0; i < pts.size(); ++i) res[i] = std::abs(conic->distance(pts[i]));
+    std::vector<double> sorted = res;
+    std::nth_element(sorted.begin(), sorted.begin() + static_cast<std::ptrdiff_t>(sorted.size() / 2), sorted.end());
+    const double mad = 1.4826 * sorted[sorted.size() / 2];
+    const double limit = std::max(3.0 * mad, 0.05);
+    std::vector<Eigen::Vector2d> next;
+    next.reserve(pts.size());
+    double ss = 0;
+    for (std::size_t i = 0; i < pts.size(); ++i)
+      if (res[i] <= limit) {
+        next.push_back(pts[i]);
+        ss += res[i] * res[i];
+      }
+    out.conic = *conic;
+    if (next.size() < std::max<std::size_t>(min_points, 6)) return std::nullopt;
+    const bool same = next.size() == cur.size();
+    cur.swap(next);
+    out.rms = std::sqrt(ss / static_cast<double>(cur.size()));
+    if (same && round > 0) break;
+  }
+  const auto conic = fit_ellipse_direct(cur);
+  if (!conic) return std::nullopt;
+  out.conic = *conic;
+  const auto e = ellipse_from_conic(out.conic);
+  if (!e) return std::nullopt;
+  out.ellipse = *e;
+  double ss = 0;
+  for (const auto& p : cur) ss += out.conic.distance(p) * out.conic.distance(p);
+  out.rms = std::sqrt(ss / static_cast<double>(cur.size()));
+  out.inlier_fraction = static_cast<double>(cur.size()) / static_cast<double>(pts.size());
+  out.inliers = std::move(cur);
+  return out;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Full-resolution sampling.
+
+struct Sampler {
+  const std::uint8_t* data = nullptr;
+  int w = 0, h = 0, bpp = 1;
+  std::size_t stride = 0;
+  double scale = 1.0;  // to the 8-bit grey scale
+
+  double pixel(int x, int y) const {
+    const std::uint8_t* row = data + static_cast<std::size_t>(y) * stride;
+    if (bpp == 1) return row[x];
+    std::uint16_t v;
+    std::memcpy(&v, row + 2 * static_cast<std::size_t>(x), 2);
+    return v;
+  }
+  // Bilinear, pixel centres at integer coordinates; false outside the frame.
+  bool sample(double x, double y, double& out) const {
+    if (!(x >= 0 && y >= 0 && x < w - 1 && y < h - 1)) return false;
+    const int x0 = static_cast<int>(x), y0 = static_cast<int>(y);
+    const double fx = x - x0, fy = y - y0;
+    const double a = pixel(x0, y0), b = pixel(x0 + 1, y0), c = pixel(x0, y0 + 1), d = pixel(x0 + 1, y0 + 1);
+    out = scale * ((a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy);
+    return true;
+  }
+};
+
+struct Lens {
+  const CameraModel* camera = nullptr;
+  Eigen::Matrix3d K, Kinv;
+  // Distorted pixel -> undistorted pixel (the pinhole image through K).
+  std::optional<Eigen::Vector2d> undistort(const Eigen::Vector2d& px) const {
+    const UndistortReport r = undistort_pixel(*camera, px);
+    if (!r.converged) return std::nullopt;
+    return (K * r.normalized.homogeneous()).hnormalized();
+  }
+  Eigen::Vector2d distort(const Eigen::Vector2d& upx) const {
+    return pixel_from_normalized(*camera, (Kinv * upx.homogeneous()).hnormalized());
+  }
+};
+
+struct EdgeHit {
+  double t = 0;         // position along the profile
+  double strength = 0;  // signed gradient at the peak (grey / px), > 0
+  double width = -1;    // sigma of the gradient peak from the Gaussian fit (< 0: not available)
+  double step_width = -1;  // sigma from the step: contrast / (peak gradient sqrt(2 pi))
+};
+
+// Gradient peak of the expected sign on a profile sampled at 1 px: central differences, then a
+// 3-point Gaussian fit (exact for a Gaussian-blurred step's derivative; parabola when a sample is
+// not positive). outermost: the last local maximum reaching half the strongest (holes: the
+// surface edge lies outside the bore wall's edge).
+std::optional<EdgeHit> locate_edge(const std::vector<double>& I, double t0, int sign, bool outermost) {
+  const int m = static_cast<int>(I.size());
+  if (m < 7) return std::nullopt;
+  std::vector<double> g(I.size(), 0.0);
+  for (int j = 1; j + 1 < m; ++j) g[j] = sign * 0.5 * (I[j + 1] - I[j - 1]);
+  int jmax = -1;
+  for (int j = 2; j + 2 < m; ++j)
+    if (jmax < 0 || g[j] > g[jmax]) jmax = j;
+  if (jmax < 0 || !(g[jmax] > 0)) return std::nullopt;
+  if (outermost) {
+    for (int j = m - 3; j > jmax; --j)
+      if (g[j] >= 0.5 * g[jmax] && g[j] >= g[j - 1] && g[j] >= g[j + 1]) {
+        jmax = j;
+        break;
+      }
+  }
+  // A peak on the window's rim is the flank of something outside the window.
+  if (g[jmax - 1] > g[jmax] || g[jmax + 1] > g[jmax]) return std::nullopt;
+  const double gm = g[jmax - 1], g0 = g[jmax], gp = g[jmax + 1];
+  EdgeHit hit;
+  hit.strength = g0;
+  // A Gaussian-blurred step of height h has the peak gradient h / (sigma sqrt(2 pi)); the window's
+  // ends give h. Robust where neighbouring edges of opposite sign narrow the peak (rings).
+  const double step = sign * ((I[static_cast<std::size_t>(m - 1)] + I[static_cast<std::size_t>(m - 2)]) - (I[0] + I[1])) / 2;
+  if (step > 0) hit.step_width = step / (g0 * 2.5066282746310002);
+  double delta = 0;
+  if (gm > 0 && gp > 0) {
+    const double lm = std::log(gm), l0 = std::log(g0), lp = std::log(gp);
+    const double d2 = lm - 2 * l0 + lp;
+    if (d2 < 0) {
+      delta = 0.5 * (lm - lp) / d2;
+      hit.width = std::sqrt(-1.0 / d2);
+    }
+  } else {
+    const double d2 = gm - 2 * g0 + gp;
+    if (d2 < 0) delta = 0.5 * (gm - gp) / d2;
+  }
+  if (!(std::abs(delta) <= 0.5)) delta = std::clamp(delta, -0.5, 0.5);
+  hit.t = t0 + jmax + delta;
+  return hit;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Coarse candidates.
+
+enum class Verdict { good, wrong_size, low_contrast, no_structure, cut };
+
+struct Candidate {
+  Eigen::Vector2d centre = Eigen::Vector2d::Zero();  // full-resolution distorted px
+  double a = 0, b = 0, angle = 0;                    // full-resolution px
+  int polarity = 1;                                  // +1: inside darker than outside
+  double contrast = 0;                               // outer edge, grey
+  double size_ratio = 1;                             // a / expected
+  Verdict verdict = Verdict::good;
+  std::string why;
+};
+
+struct Setup {
+  const DetectionOptions* opt = nullptr;
+  Sampler sampler;
+  Lens lens;
+  double expected_radius_px = 0;  // outer edge
+  std::vector<double> radii;      // mm, outermost first
+  bool ring = true;
+};
+
+// Mean of `diff` in bands of normalised elliptical radius; returns false when a band is empty.
+bool band_means(const cv::Mat& diff, const cv::RotatedRect& box, const std::vector<std::pair<double, double>>& bands,
+                std::vector<double>& means) {
+  const double a = static_cast<double>(box.size.width) / 2.0, b = static_cast<double>(box.size.height) / 2.0;
+  const double ang = static_cast<double>(box.angle) * kPi / 180.0;
+  const double bcx = static_cast<double>(box.center.x), bcy = static_cast<double>(box.center.y);
+  const double ca = std::cos(ang), sa = std::sin(ang);
+  double rho_max = 0;
+  for (const auto& bd : bands) rho_max = std::max(rho_max, bd.second);
+  const double reach = rho_max * std::max(a, b) + 1;
+  const int x0 = std::max(0, static_cast<int>(bcx - reach)), x1 = std::min(diff.cols - 1, static_cast<int>(bcx + reach));
+  const int y0 = std::max(0, static_cast<int>(bcy - reach)), y1 = std::min(diff.rows - 1, static_cast<int>(bcy + reach));
+  std::vector<double> sum(bands.size(), 0.0);
+  std::vector<int> cnt(bands.size(), 0);
+  for (int y = y0; y <= y1; ++y) {
+    const float* row = diff.ptr<float>(y);
+    for (int x = x0; x <= x1; ++x) {
+      const double dx = x - bcx, dy = y - bcy;
+      const double u = (dx * ca + dy * sa) / a, v = (-dx * sa + dy * ca) / b;
+      const double rho = std::sqrt(u * u + v * v);
+      for (std::size_t k = 0; k < bands.size(); ++k)
+        if (rho >= bands[k].first && rho < bands[k].second) {
+          sum[k] += static_cast<double>(row[x]);
+          ++cnt[k];
+        }
+    }
+  }
+  means.assign(bands.size(), 0.0);
+  for (std::size_t k = 0; k < bands.size(); ++k) {
+    if (cnt[k] < 3) return false;
+    means[k] = sum[k] / cnt[k];
+  }
+  return true;
+}
+
+struct CoarseResult {
+  std::vector<Candidate> candidates;
+  std::string global_problem;  // e.g. uniform image
+  DetectionStatus global_status = DetectionStatus::ok;
+};
+
+CoarseResult find_candidates(const cv::Mat& full, const Setup& s) {
+  const DetectionOptions& opt = *s.opt;
+  CoarseResult out;
+  // Region: the whole frame, or a square around the expected position with room for a target
+  // whose centre lies on the ROI circle.
+  cv::Rect region(0, 0, full.cols, full.rows);
+  if (opt.expected_px) {
+    const double margin = opt.roi_radius_px + 1.6 * s.expected_radius_px * (1 + opt.size_tolerance) + 8;
+    const double ex = opt.expected_px->x(), ey = opt.expected_px->y();
+    const int x0 = static_cast<int>(std::floor(std::clamp(ex - margin, 0.0, static_cast<double>(full.cols))));
+    const int y0 = static_cast<int>(std::floor(std::clamp(ey - margin, 0.0, static_cast<double>(full.rows))));
+    const int x1 = static_cast<int>(std::ceil(std::clamp(ex + margin, 0.0, static_cast<double>(full.cols))));
+    const int y1 = static_cast<int>(std::ceil(std::clamp(ey + margin, 0.0, static_cast<double>(full.rows))));
+    region = cv::Rect(x0, y0, x1 - x0, y1 - y0);
+  }
+  // Reduction so that the outer radius spans at least ~12 coarse pixels.
+  const int f = std::clamp(static_cast<int>(s.expected_radius_px / 12.0), 1, 4);
+  region.width -= region.width % f;
+  region.height -= region.height % f;
+  if (region.width < 8 * f || region.height < 8 * f) {
+    out.global_status = DetectionStatus::no_target;
+    out.global_problem = "region of interest lies outside the frame";
+    return out;
+  }
+  const cv::Mat src = full(region);
+  cv::Mat reduced;
+  if (f > 1)
+    cv::resize(src, reduced, cv::Size(src.cols / f, src.rows / f), 0, 0, cv::INTER_AREA);
+  else
+    reduced = src;
+  cv::Mat small;
+  reduced.convertTo(small, CV_32F, s.sampler.scale);
+
+  {
+    cv::Mat sat;
+    cv::compare(small, 254.0, sat, cv::CMP_GE);
+    const double frac = cv::countNonZero(sat) / static_cast<double>(small.total());
+    if (frac > 0.5) {
+      out.global_status = DetectionStatus::bad_image;
+      out.global_problem = "overexposed: " + fmt(100 * frac, 0) + " % of the image saturated";
+      return out;
+    }
+  }
+  double lo = 0, hi = 0;
+  cv::minMaxLoc(small, &lo, &hi);
+  if (hi - lo < 0.25 * opt.min_contrast_grey) {
+    // A uniform frame (lens cap, dark, blown out): say so rather than "no target". Within a
+    // region of interest it only means the target is not there.
+    out.global_status = opt.expected_px ? DetectionStatus::no_target : DetectionStatus::low_contrast;
+    out.global_problem = std::string(opt.expected_px ? "region of interest" : "image") + " without contrast (grey " +
+                         fmt(lo, 0) + ".." + fmt(hi, 0) + " in the 8-bit scale)";
+    return out;
+  }
+
+  // Local background: box mean over ~8 expected radii; second pass leaves out the pixels that
+  // differ from the first estimate by more than the threshold (the targets themselves), so a
+  // dark target does not pull the background down around itself and create a false bright halo.
+  const double rc = s.expected_radius_px / f;
+  int k = static_cast<int>(8 * rc) | 1;
+  k = std::min(k, (std::min(small.cols, small.rows) - 1) | 1);
+  k = std::max(k, 3);
+  const double thr = 0.5 * opt.min_contrast_grey;
+  cv::Mat bg1, diff1, keep, num, den, bg;
+  cv::blur(small, bg1, cv::Size(k, k), cv::Point(-1, -1), cv::BORDER_REFLECT);
+  cv::absdiff(small, bg1, diff1);
+  cv::compare(diff1, thr, keep, cv::CMP_LT);
+  keep.convertTo(keep, CV_32F, 1.0 / 255.0);
+  cv::blur(small.mul(keep), num, cv::Size(k, k), cv::Point(-1, -1), cv::BORDER_REFLECT);
+  cv::blur(keep, den, cv::Size(k, k), cv::Point(-1, -1), cv::BORDER_REFLECT);
+  cv::max(den, 0.05, den);
+  cv::divide(num, den, bg);
+  cv::Mat diff = small - bg;
+
+  const int polarity_choice = opt.target.polarity == TargetModel::Polarity::dark_on_light   ? 1
+                              : opt.target.polarity == TargetModel::Polarity::light_on_dark ? -1
+                                                                                            : 0;
+  const bool frame_left = region.x == 0, frame_top = region.y == 0;
+  const bool frame_right = region.x + region.width >= full.cols - f, frame_bottom = region.y + region.height >= full.rows - f;
+
+  for (int pol : {1, -1}) {
+    if (polarity_choice != 0 && pol != polarity_choice) continue;
+    cv::Mat mask;
+    if (pol > 0)
+      cv::compare(diff, -thr, mask, cv::CMP_LT);
+    else
+      cv::compare(diff, thr, mask, cv::CMP_GT);
+    std::vector<std::vector<cv::Point>> contours;
+    cv::findContours(mask, contours, cv::RETR_EXTERNAL, cv::CHAIN_APPROX_NONE);
+    for (const auto& c : contours) {
+      if (c.size() < 8) continue;
+      const double area = cv::contourArea(c);
+      if (area < kPi * (0.3 * rc) * (0.3 * rc)) continue;  // texture, dust: not even a candidate
+      const cv::Rect br = cv::boundingRect(c);
+      const bool touches = (br.x <= 0 && frame_left) || (br.y <= 0 && frame_top) ||
+                           (br.x + br.width >= small.cols && frame_right) || (br.y + br.height >= small.rows && frame_bottom);
+      const bool touches_roi = br.x <= 0 || br.y <= 0 || br.x + br.width >= small.cols || br.y + br.height >= small.rows;
+      const double max_extent = 2 * rc * (1 + opt.size_tolerance) + 2;
+      if (touches) {
+        if (br.width <= max_extent && br.height <= max_extent && area > 0.15 * kPi * rc * rc) {
+          Candidate cand;
+          cand.verdict = Verdict::cut;
+          cand.centre = {f * (br.x + 0.5 * br.width) + (f - 1) / 2.0 + region.x, f * (br.y + 0.5 * br.height) + (f - 1) / 2.0 + region.y};
+          cand.why = "blob of the target's size touches the frame border";
+          out.candidates.push_back(cand);
+        }
+        continue;
+      }
+      if (touches_roi) continue;  // a blob cut by the ROI (not the frame): outside the search
+      const cv::RotatedRect box = cv::fitEllipse(c);
+      const double bw = static_cast<double>(box.size.width), bh = static_cast<double>(box.size.height);
+      const double a = std::max(bw, bh) / 2.0;
+      const double b = std::min(bw, bh) / 2.0;
+      if (!(b > 0)) continue;
+      std::vector<cv::Point> hull;
+      cv::convexHull(c, hull);
+      const double hull_area = cv::contourArea(hull);
+      const double fill = area / (kPi * a * b);
+      // Shape: a filled ellipse (rings: the outer contour encloses the inner rings).
+      if (fill < 0.8 || fill > 1.2 || hull_area <= 0 || area / hull_area < 0.88 || b / a < kCos35 - 0.05) continue;
+      Candidate cand;
+      cand.polarity = pol;
+      cand.centre = {f * static_cast<double>(box.center.x) + (f - 1) / 2.0 + region.x,
+                     f * static_cast<double>(box.center.y) + (f - 1) / 2.0 + region.y};
+      cand.a = a * f;
+      cand.b = b * f;
+      cand.angle = (static_cast<double>(box.angle) + (bw >= bh ? 0.0 : 90.0)) * kPi / 180.0;
+      // The mask boundary sits on the outer foot of the blurred edge: about a coarse pixel wide.
+      cand.size_ratio = (a - 0.5) / rc;
+      if (std::abs(cand.size_ratio - 1) > opt.size_tolerance) {
+        cand.verdict = Verdict::wrong_size;
+        cand.why = "blob radius " + fmt((a - 0.5) * f, 1) + " px, expected " + fmt(s.expected_radius_px, 1) + " px";
+        out.candidates.push_back(cand);
+        continue;
+      }
+      if (opt.expected_px && (cand.centre - *opt.expected_px).norm() > opt.roi_radius_px) continue;
+      // Structure: band means of the background-corrected image between the model's edges.
+      std::vector<std::pair<double, double>> bands;
+      const double m = std::max(1.5 / b, 0.07);
+      bands.emplace_back(1.0 + m + 0.05, 1.45);  // outside
+      for (std::size_t e = 0; e < s.radii.size(); ++e) {
+        const double outer = s.radii[e] / s.radii[0];
+        const double inner = e + 1 < s.radii.size() ? s.radii[e + 1] / s.radii[0] : 0.0;
+        // Holes: only the outer part of the opening (the bore wall can fill the rest).
+        const double lo_rho = s.ring ? inner + (inner > 0 ? m : 0.0) : 0.55;
+        bands.emplace_back(lo_rho, outer - m);
+      }
+      std::vector<double> means;
+      cv::RotatedRect nb = box;
+      if (!band_means(diff, nb, bands, means)) {
+        cand.verdict = Verdict::no_structure;
+        cand.why = "too small to check the ring structure";
+        out.candidates.push_back(cand);
+        continue;
+      }
+      // Edge e separates band e+1 (inside) from band e (outside); inside darker for polarity +1 at
+      // the outer edge, alternating inwards.
+      cand.contrast = pol * (means[0] - means[1]);
+      bool structure = true;
+      for (std::size_t e = 1; e < s.radii.size() && s.ring; ++e) {
+        const double sign = (e % 2 == 0) ? 1.0 : -1.0;
+        const double ce = pol * sign * (means[e] - means[e + 1]);
+        if (ce < std::max(0.5 * opt.min_contrast_grey, 0.25 * cand.contrast)) structure = false;
+      }
+      if (cand.contrast < opt.min_contrast_grey) {
+        cand.verdict = Verdict::low_contrast;
+        cand.why = "contrast " + fmt(cand.contrast, 1) + " grey, minimum " + fmt(opt.min_contrast_grey, 1);
+      } else if (!structure) {
+        cand.verdict = Verdict::no_structure;
+        cand.why = "blob of the right size without the ring structure";
+      }
+      out.candidates.push_back(cand);
+    }
+  }
+  return out;
+}
+
+// ---------------------------------------------------------------------------------------------
+// Fine stage.
+
+struct EdgeFit {
+  RobustFit fit;
+  double width = 0;     // median gradient-peak sigma, px
+  double strength = 0;  // median gradient, grey / px
+  std::size_t rays = 0;
+};
+
+struct Fine {
+  DetectionStatus status = DetectionStatus::ok;
+  std::string reason;
+  Detection det;
+};
+
+double median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2), v.end());
+  return v[v.size() / 2];
+}
+
+// Pass 1: radial profiles from the coarse centre in the distorted image; the search window of
+// edge k is centred on the coarse ellipse scaled by r_k / r_0.
+std::vector<Eigen::Vector2d> radial_pass(const Setup& s, const Candidate& c, std::size_t edge, int sign, double half_window,
+                                         std::vector<double>& widths, std::vector<double>& strengths, std::size_t& rays) {
+  const double scale = s.radii[edge] / s.radii[0];
+  const double mean_r = 0.5 * (c.a + c.b) * scale;
+  const int n = std::clamp(static_cast<int>(2 * kPi * mean_r / 1.5), 48, 720);
+  rays = static_cast<std::size_t>(n);
+  std::vector<Eigen::Vector2d> pts;
+  pts.reserve(static_cast<std::size_t>(n));
+  std::vector<double> prof;
+  const int len = static_cast<int>(std::ceil(2 * half_window)) + 3;
+  for (int i = 0; i < n; ++i) {
+    const double th = 2 * kPi * i / n;
+    const double dth = th - c.angle;
+    const double rho = c.a * c.b / std::hypot(c.b * std::cos(dth), c.a * std::sin(dth)) * scale;
+    const Eigen::Vector2d dir(std::cos(th), std::sin(th));
+    const double t0 = rho - half_window - 1;
+    if (t0 < 1) continue;
+    prof.assign(static_cast<std::size_t>(len), 0.0);
+    bool ok = true;
+    for (int j = 0; j < len && ok; ++j) {
+      const Eigen::Vector2d p = c.centre + (t0 + j) * dir;
+      ok = s.sampler.sample(p.x(), p.y(), prof[static_cast<std::size_t>(j)]);
+    }
+    if (!ok) continue;
+    const auto hit = locate_edge(prof, t0, sign, !s.ring);
+    if (!hit) continue;
+    const auto u = s.lens.undistort(c.centre + hit->t * dir);
+    if (!u) continue;
+    pts.push_back(*u);
+    const double wd = s.ring ? hit->step_width : hit->width;
+    if (wd > 0) widths.push_back(wd);
+    strengths.push_back(hit->strength);
+  }
+  return pts;
+}
+
+// Pass 2: profiles along the normals of the fitted ellipse, i.e. straight lines in undistorted
+// pixels; each sample is mapped into the distorted frame to read the image.
+std::vector<Eigen::Vector2d> normal_pass(const Setup& s, const Ellipse& e, int sign, double half_window,
+                                         std::vector<double>& widths, std::vector<double>& strengths, std::size_t& rays) {
+  const double perimeter = kPi * (3 * (e.semi_major + e.semi_minor) -
+                                  std::sqrt((3 * e.semi_major + e.semi_minor) * (e.semi_major + 3 * e.semi_minor)));
+  const int n = std::clamp(static_cast<int>(perimeter), 64, 1500);
+  rays = static_cast<std::size_t>(n);
+  const double ca = std::cos(e.angle_rad), sa = std::sin(e.angle_rad);
+  std::vector<Eigen::Vector2d> pts;
+  pts.reserve(static_cast<std::size_t>(n));
+  const int len = static_cast<int>(std::ceil(2 * half_window)) + 3;
+  std::vector<double> prof(static_cast<std::size_t>(len));
+  for (int i = 0; i < n; ++i) {
+    const double ph = 2 * kPi * (i + 0.5) / n;
+    const double lx = e.semi_major * std::cos(ph), ly = e.semi_minor * std::sin(ph);
+    const Eigen::Vector2d p = e.centre + Eigen::Vector2d(ca * lx - sa * ly, sa * lx + ca * ly);
+    const double nx = e.semi_minor * std::cos(ph), ny = e.semi_major * std::sin(ph);
+    Eigen::Vector2d nrm(ca * nx - sa * ny, sa * nx + ca * ny);
+    nrm.normalize();
+    const double t0 = -half_window - 1;
+    bool ok = true;
+    for (int j = 0; j < len && ok; ++j) {
+      const Eigen::Vector2d q = s.lens.distort(p + (t0 + j) * nrm);
+      ok = s.sampler.sample(q.x(), q.y(), prof[static_cast<std::size_t>(j)]);
+    }
+    if (!ok) continue;
+    const auto hit = locate_edge(prof, t0, sign, !s.ring);
+    if (!hit) continue;
+    pts.push_back(p + hit->t * nrm);
+    const double wd = s.ring ? hit->step_width : hit->width;
+    if (wd > 0) widths.push_back(wd);
+    strengths.push_back(hit->strength);
+  }
+  return pts;
+}
+
+
+Fine refine(const Setup& s, const Candidate& c) {
+  const DetectionOptions& opt = *s.opt;
+  Fine out;
+  const std::size_t ne = s.ring ? s.radii.size() : 1;
+  std::vector<std::optional<EdgeFit>> fits(ne);
+  const double px_per_mm = 0.5 * (c.a + c.b) / s.radii[0];
+  double blur_width = 1.5;
+  for (std::size_t e = 0; e < ne; ++e) {
+    // Outward from dark to light is a positive gradient; the outer edge of a dark target is
+    // dark->light outwards, and the sign alternates inwards.
+    const int sign = c.polarity * ((e % 2 == 0) ? 1 : -1);
+    double gap = std::numeric_limits<double>::infinity();
+    if (e > 0) gap = std::min(gap, (s.radii[e - 1] - s.radii[e]) * px_per_mm);
+    if (e + 1 < s.radii.size() && s.ring) gap = std::min(gap, (s.radii[e] - s.radii[e + 1]) * px_per_mm);
+    if (!s.ring && s.radii.size() == 1) gap = s.radii[0] * px_per_mm;
+    const double radius_px = s.radii[e] * px_per_mm;
+    const double w1 = std::max(4.0, std::min({0.4 * gap, 0.3 * radius_px, 14.0}));
+    std::vector<double> widths, strengths;
+    std::size_t rays = 0;
+    const auto p1 = radial_pass(s, c, e, sign, w1, widths, strengths, rays);
+    if (p1.size() < rays / 2) continue;
+    auto f1 = robust_fit(p1, rays / 3);
+    if (!f1) continue;
+    if (e == 0) blur_width = std::max(1.0, median(widths));
+    const double w2 = std::max(3.0, std::min({3.0 + 2.5 * blur_width, 0.45 * gap, 0.3 * radius_px}));
+    widths.clear();
+    strengths.clear();
+    const auto p2 = normal_pass(s, f1->ellipse, sign, w2, widths, strengths, rays);
+    if (p2.size() < rays / 2) continue;
+    auto f2 = robust_fit(p2, rays / 3);
+    if (!f2) continue;
+    EdgeFit ef;
+    ef.fit = std::move(*f2);
+    ef.width = median(widths);
+    ef.strength = median(strengths);
+    ef.rays = rays;
+    fits[e] = std::move(ef);
+  }
+  if (!fits[0]) {
+    // Distinguish a blurred target from nothing at all.
+    out.status = DetectionStatus::no_target;
+    out.reason = "outer edge not found along the profiles";
+    return out;
+  }
+  const EdgeFit& outer = *fits[0];
+  // Gradient-peak width = blur combined with the pixel box (1/12) and the central difference's
+  // two-pixel base (1/3).
+  const double blur_sigma = std::sqrt(std::max(0.0, outer.width * outer.width - 0.42));
+  if (blur_sigma > opt.max_blur_sigma_px) {
+    out.status = DetectionStatus::out_of_focus;
+    out.reason = "edge blur sigma " + fmt(blur_sigma, 2) + " px exceeds " + fmt(opt.max_blur_sigma_px, 2) + " px";
+    return out;
+  }
+  // The fitted outer ellipse must lie in the frame (a cut ellipse is fitted from a partial arc).
+  for (int i = 0; i < 72; ++i) {
+    const double ph = 2 * kPi * i / 72;
+    const Ellipse& E = outer.fit.ellipse;
+    const double lx = E.semi_major * std::cos(ph), ly = E.semi_minor * std::sin(ph);
+    const Eigen::Vector2d p = E.centre + Eigen::Vector2d(std::cos(E.angle_rad) * lx - std::sin(E.angle_rad) * ly,
+                                                         std::sin(E.angle_rad) * lx + std::cos(E.angle_rad) * ly);
+    const Eigen::Vector2d q = s.lens.distort(p);
+    if (!(q.x() >= 2 && q.y() >= 2 && q.x() <= s.sampler.w - 3 && q.y() <= s.sampler.h - 3)) {
+      out.status = DetectionStatus::cut_by_border;
+      out.reason = "the target's outer edge leaves the frame";
+      return out;
+    }
+  }
+  // Apparent size check at full resolution.
+  const double size_ratio = outer.fit.ellipse.semi_major / s.expected_radius_px;
+  if (std::abs(size_ratio - 1) > opt.size_tolerance) {
+    out.status = DetectionStatus::wrong_size;
+    out.reason = "outer edge radius " + fmt(outer.fit.ellipse.semi_major, 1) + " px, expected " + fmt(s.expected_radius_px, 1);
+    return out;
+  }
+  // Inner edges must be concentric and at the model's ratios, else they are not used.
+  std::vector<std::size_t> used{0};
+  for (std::size_t e = 1; e < ne; ++e) {
+    if (!fits[e]) continue;
+    const Ellipse& E = fits[e]->fit.ellipse;
+    const double ratio = E.semi_major / outer.fit.ellipse.semi_major;
+    const double want = s.radii[e] / s.radii[0];
+    if ((E.centre - outer.fit.ellipse.centre).norm() < 0.05 * outer.fit.ellipse.semi_major + 1.0 &&
+        std::abs(ratio / want - 1) < 0.12)
+      used.push_back(e);
+  }
+
+  Detection& d = out.det;
+  // Formal centre variance per axis of an ellipse fit: about 2 rms^2 / N.
+  auto centre_var = [](const EdgeFit& ef) {
+    const double r = std::max(ef.fit.rms, 0.02);
+    return 2 * r * r / static_cast<double>(ef.fit.inliers.size());
+  };
+  Eigen::Vector2d centre_u = outer.fit.ellipse.centre;
+  double var = centre_var(outer);
+  if (s.ring && used.size() >= 2) {
+    // Ellipse centres of concentric circles: e_k = c + r_k^2 v to first order (the exact form is
+    // a ratio whose second-order term is r^2 sin^2(tilt) / Z^2 ~ 1e-4 of the offset). Weighted
+    // least squares for (c, v); the intercept c is the image of the common centre.
+    Eigen::Matrix2d N = Eigen::Matrix2d::Zero();
+    Eigen::Matrix<double, 2, 2> rhs = Eigen::Matrix2d::Zero();  // columns: x, y
+    for (std::size_t e : used) {
+      const double w = 1.0 / centre_var(*fits[e]);
+      const double r2 = s.radii[e] * s.radii[e];
+      const Eigen::Vector2d row(1.0, r2);
+      N += w * row * row.transpose();
+      rhs.col(0) += w * row * fits[e]->fit.ellipse.centre.x();
+      rhs.col(1) += w * row * fits[e]->fit.ellipse.centre.y();
+    }
+    const Eigen::Matrix2d Ninv = N.inverse();
+    const Eigen::Matrix2d sol = Ninv * rhs;
+    centre_u = {sol(0, 0), sol(0, 1)};
+    var = Ninv(0, 0);
+    d.perspective_corrected = true;
+  } else if (opt.plane_normal_camera && opt.plane_normal_camera->allFinite() && opt.plane_normal_camera->norm() > 0.5) {
+    // The circle's centre is the pole of the plane's line at infinity; its image is the pole of
+    // the vanishing line l = K^-T n with respect to the image conic: c ~ C^-1 l.
+    const Eigen::Vector3d l = s.lens.K.transpose().inverse() * opt.plane_normal_camera->normalized();
+    const Eigen::Vector3d ch = outer.fit.conic.matrix().fullPivLu().solve(l);
+    if (std::abs(ch.z()) > 1e-12 && ch.allFinite()) {
+      const Eigen::Vector2d cc = ch.hnormalized();
+      if ((cc - centre_u).norm() < 0.2 * outer.fit.ellipse.semi_major) {
+        centre_u = cc;
+        d.perspective_corrected = true;
+      }
+    }
+    if (!d.perspective_corrected) d.note = "plane normal inconsistent with the ellipse: centre not corrected";
+  } else {
+    d.note = s.ring ? "single ring edge: centre not corrected" : "no plane normal: centre not corrected";
+  }
+  d.centre_px = s.lens.distort(centre_u);
+  for (std::size_t e : used) d.edges.push_back(fits[e]->fit.ellipse);
+  for (std::size_t e : used)
+    for (const auto& p : fits[e]->fit.inliers) d.edge_points_px.push_back(s.lens.distort(p));
+  d.sigma_px = std::hypot(kSigmaScale * std::sqrt(var), kSigmaFloorPx);
+  // Quality: fraction of the profiles that gave an inlier edge, residual relative to 0.3 px,
+  // and the edge strength relative to the minimum contrast's.
+  const double found = static_cast<double>(outer.fit.inliers.size()) / static_cast<double>(std::max<std::size_t>(outer.rays, 1));
+  const double contrast_term = std::min(1.0, outer.strength * outer.width * 2.5 / (3 * opt.min_contrast_grey));
+  d.quality = std::clamp(found * std::exp(-outer.fit.rms / 0.3) * contrast_term, 0.0, 1.0);
+  if (!std::isfinite(d.centre_px.x()) || !std::isfinite(d.centre_px.y())) {
+    out.status = DetectionStatus::no_target;
+    out.reason = "centre not finite";
+  }
+  return out;
+}
+
+std::string image_problem(const ImageView& im) {
+  if (im.data == nullptr) return "null image data";
+  if (im.width <= 0 || im.height <= 0)
+    return "image size " + std::to_string(im.width) + " x " + std::to_string(im.height) + " is not positive";
+  if (im.width < 32 || im.height < 32)
+    return "image " + std::to_string(im.width) + " x " + std::to_string(im.height) + " is smaller than 32 x 32";
+  if (im.width > 20000 || im.height > 20000)
+    return "image " + std::to_string(im.width) + " x " + std::to_string(im.height) + " exceeds 20000 px";
+  if (im.bytes_per_pixel != 1 && im.bytes_per_pixel != 2)
+    return "bytes_per_pixel " + std::to_string(im.bytes_per_pixel) + " (expected 1 or 2)";
+  const std::size_t row = static_cast<std::size_t>(im.width) * static_cast<std::size_t>(im.bytes_per_pixel);
+  if (im.stride < row) return "stride " + std::to_string(im.stride) + " smaller than a row of " + std::to_string(row) + " bytes";
+  if (im.stride > (std::size_t{1} << 31)) return "stride " + std::to_string(im.stride) + " implausibly large";
+  return {};
+}
+
+std::string options_problem(const DetectionOptions& o) {
+  const auto& r = o.target.edge_radii_mm;
+  if (r.empty()) return "target model without edge radii";
+  if (r.size() > 16) return "target model with more than 16 edges";
+  for (std::size_t i = 0; i < r.size(); ++i) {
+    if (!(r[i] > 0) || !std::isfinite(r[i])) return "edge radius " + fmt(r[i]) + " mm is not positive";
+    if (i > 0 && !(r[i] < r[i - 1])) return "edge radii must be strictly decreasing (outermost first)";
+  }
+  if (!(o.working_distance_mm > 0) || !std::isfinite(o.working_distance_mm)) return "working distance must be positive";
+  if (!(o.size_tolerance > 0 && o.size_tolerance < 1)) return "size_tolerance must be in (0, 1)";
+  if (!(o.min_contrast_grey > 0) || !std::isfinite(o.min_contrast_grey)) return "min_contrast_grey must be positive";
+  if (!(o.max_blur_sigma_px > 0)) return "max_blur_sigma_px must be positive";
+  if (o.expected_px && (!o.expected_px->allFinite() || !(o.roi_radius_px > 0) || !std::isfinite(o.roi_radius_px)))
+    return "expected_px / roi_radius_px not finite and positive";
+  return {};
+}
+
+DetectionReport refuse(DetectionStatus st, std::string why) {
+  DetectionReport r;
+  r.status = st;
+  r.reason = std::move(why);
+  return r;
+}
+
+DetectionReport detect_impl(const ImageView& image, const DetectionOptions& opt) {
+  if (std::string p = image_problem(image); !p.empty()) return refuse(DetectionStatus::bad_image, p);
+  if (std::string p = camera_model_problem(opt.camera); !p.empty()) return refuse(DetectionStatus::bad_image, "camera: " + p);
+  if (opt.camera.width != image.width || opt.camera.height != image.height)
+    return refuse(DetectionStatus::bad_image, "image is " + std::to_string(image.width) + " x " + std::to_string(image.height) +
+                                                  " but the camera model is " + std::to_string(opt.camera.width) + " x " +
+                                                  std::to_string(opt.camera.height));
+  if (std::string p = options_problem(opt); !p.empty()) return refuse(DetectionStatus::bad_image, "options: " + p);
+
+  Setup s;
+  s.opt = &opt;
+  s.ring = opt.target.kind == TargetModel::Kind::ring;
+  s.radii = opt.target.edge_radii_mm;
+  if (!s.ring) s.radii.resize(1);
+  s.expected_radius_px = opt.camera.fx * s.radii[0] / opt.working_distance_mm;
+  if (s.expected_radius_px < 6) return refuse(DetectionStatus::wrong_size, "expected radius " + fmt(s.expected_radius_px, 1) + " px is too small to measure");
+  if (s.expected_radius_px > 0.45 * std::min(image.width, image.height))
+    return refuse(DetectionStatus::wrong_size, "expected radius " + fmt(s.expected_radius_px, 0) + " px does not fit the frame");
+  s.sampler = {image.data, image.width, image.height, image.bytes_per_pixel, image.stride, 1.0};
+  s.lens.camera = &opt.camera;
+  s.lens.K = camera_matrix(opt.camera);
+  s.lens.Kinv = s.lens.K.inverse();
+
+  const int type = image.bytes_per_pixel == 1 ? CV_8UC1 : CV_16UC1;
+  // Wrap without copying; OpenCV's Mat wants a non-const pointer but nothing here writes to it.
+  const cv::Mat full(image.height, image.width, type, const_cast<std::uint8_t*>(image.data), image.stride);
+  if (image.bytes_per_pixel == 2) {
+    // 16-bit frames: full-scale 16 bit, or 12 bit delivered unscaled (maximum below 4096).
+    double mx = 0;
+    cv::minMaxLoc(full, nullptr, &mx);
+    s.sampler.scale = mx < 4096 ? 255.0 / 4095.0 : 255.0 / 65535.0;
+  }
+
+  CoarseResult coarse = find_candidates(full, s);
+  if (coarse.global_status != DetectionStatus::ok) return refuse(coarse.global_status, coarse.global_problem);
+
+  // Good candidates, concentric duplicates merged (keep the better size match).
+  std::vector<Candidate> good;
+  for (const Candidate& c : coarse.candidates)
+    if (c.verdict == Verdict::good) good.push_back(c);
+  std::sort(good.begin(), good.end(), [](const Candidate& x, const Candidate& y) { return std::abs(x.size_ratio - 1) < std::abs(y.size_ratio - 1); });
+  std::vector<Candidate> merged;
+  for (const Candidate& c : good) {
+    bool dup = false;
+    for (const Candidate& m : merged)
+      if ((m.centre - c.centre).norm() < 0.5 * s.expected_radius_px) dup = true;
+    if (!dup) merged.push_back(c);
+  }
+
+  DetectionReport report;
+  std::vector<Fine> failures;
+  for (const Candidate& c : merged) {
+    Fine f = refine(s, c);
+    if (f.status == DetectionStatus::ok)
+      report.targets.push_back(std::move(f.det));
+    else
+      failures.push_back(std::move(f));
+  }
+  if (!report.targets.empty()) {
+    if (report.targets.size() > 1 && !opt.all_targets) {
+      std::string where;
+      for (std::size_t i = 0; i < report.targets.size() && i < 4; ++i)
+        where += (i ? ", (" : "(") + fmt(report.targets[i].centre_px.x(), 0) + ", " + fmt(report.targets[i].centre_px.y(), 0) + ")";
+      DetectionReport r = refuse(DetectionStatus::several_targets, std::to_string(report.targets.size()) + " targets at " + where);
+      r.targets = std::move(report.targets);
+      return r;
+    }
+    // Sort by rows (v within a target radius), then u.
+    auto& t = report.targets;
+    std::sort(t.begin(), t.end(), [](const Detection& x, const Detection& y) { return x.centre_px.y() < y.centre_px.y(); });
+    std::vector<int> row(t.size(), 0);
+    for (std::size_t i = 1; i < t.size(); ++i)
+      row[i] = row[i - 1] + (t[i].centre_px.y() - t[i - 1].centre_px.y() > s.expected_radius_px ? 1 : 0);
+    std::vector<std::size_t> idx(t.size());
+    for (std::size_t i = 0; i < idx.size(); ++i) idx[i] = i;
+    std::stable_sort(idx.begin(), idx.end(), [&](std::size_t x, std::size_t y) {
+      return row[x] != row[y] ? row[x] < row[y] : t[x].centre_px.x() < t[y].centre_px.x();
+    });
+    std::vector<Detection> sorted;
+    for (std::size_t i : idx) sorted.push_back(std::move(t[i]));
+    t = std::move(sorted);
+    report.status = DetectionStatus::ok;
+    return report;
+  }
+  if (!failures.empty()) return refuse(failures.front().status, failures.front().reason);
+  // No good candidate: the most specific reason.
+  for (Verdict v : {Verdict::cut, Verdict::low_contrast, Verdict::wrong_size, Verdict::no_structure})
+    for (const Candidate& c : coarse.candidates)
+      if (c.verdict == v) {
+        const DetectionStatus st = v == Verdict::cut            ? DetectionStatus::cut_by_border
+                                   : v == Verdict::low_contrast ? DetectionStatus::low_contrast
+                                   : v == Verdict::wrong_size   ? DetectionStatus::wrong_size
+                                                                : DetectionStatus::no_target;
+        return refuse(st, c.why);
+      }
+  return refuse(DetectionStatus::no_target, opt.expected_px ? "no target within the region of interest" : "no blob of the target's size and shape");
+}
+
+}  // namespace
+
+DetectionReport detect_target(const ImageView& image, const DetectionOptions& options) noexcept {
+  try {
+    return detect_impl(image, options);
+  } catch (const cv::Exception& e) {
+    DetectionReport r;
+    r.status = DetectionStatus::bad_image;
+    try {
+      r.reason = std::string("OpenCV: ") + e.what();
+    } catch (...) {
+    }
+    return r;
+  } catch (const std::bad_alloc&) {
+    DetectionReport r;
+    r.status = DetectionStatus::bad_image;
+    r.reason = "out of memory";  // fits the small-string buffer: no allocation
+    return r;
+  } catch (const std::exception& e) {
+    DetectionReport r;
+    r.status = DetectionStatus::bad_image;
+    try {
+      r.reason = std::string("internal error: ") + e.what();
+    } catch (...) {
+    }
+    return r;
+  } catch (...) {
+    return DetectionReport{};
+  }
+}
+
+}  // namespace cellalign
