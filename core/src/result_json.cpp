@@ -48,7 +48,7 @@ nlohmann::json result_to_json(const SolveReport& report, const SolveProblem& pro
                         {"ray_distance_mm", o.ray_distance_mm}};
     if (o.index < problem.observations.size()) {
       const std::size_t p = problem.observations[o.index].point;
-      e["point"] = p < problem.point_ids.size() ? problem.point_ids[p] : std::to_string(p + 1);
+      e["point"] = p < problem.point_ids.size() ? problem.point_ids[p] : "P" + std::to_string(p + 1);
     }
     if (!o.used) e["rejection"] = o.rejection;
     obs.push_back(e);
@@ -65,7 +65,8 @@ nlohmann::json result_to_json(const SolveReport& report, const SolveProblem& pro
       {"variance_factor", report.variance_factor},
       {"noise_model_consistent", report.noise_model_consistent},
       {"covariance_inflated", report.covariance_inflated},
-      {"inlier_threshold_sigma", report.inlier_threshold_sigma}};
+      {"inlier_threshold_sigma", report.inlier_threshold_sigma},
+      {"residual_scale", report.residual_scale}};
   nlohmann::json points = nlohmann::json::array();
   for (const PointResult& p : report.points) points.push_back(point_json(p));
   j["points"] = points;

@@ -691,7 +691,7 @@ class DocumentBuilder final : public json::json_sax_t {
   std::vector<std::string> keys_;  // per open object, the key being read
 };
 
-json parse_text(const std::string& text) {
+json parse_text_impl(const std::string& text) {
   json root;
   DocumentBuilder builder(root);
   if (!json::sax_parse(text, &builder, json::input_format_t::json, /*strict=*/true, /*ignore_comments=*/false)) {
@@ -754,7 +754,9 @@ Session parse_session(const json& document) {
   return session;
 }
 
-Session parse_session_text(const std::string& text) { return parse_session(parse_text(text)); }
+json parse_json_text(const std::string& text) { return parse_text_impl(text); }
+
+Session parse_session_text(const std::string& text) { return parse_session(parse_text_impl(text)); }
 
 json session_to_json(const Session& session) {
   json doc = json::object();

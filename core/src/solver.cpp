@@ -69,6 +69,11 @@ namespace {
 
 using Clock = std::chrono::steady_clock;
 
+// The id of locating point i, or its 1-based number when the problem carries no ids.
+std::string point_name(const SolveProblem& problem, std::size_t i) {
+  return i < problem.point_ids.size() ? problem.point_ids[i] : "P" + std::to_string(i + 1);
+}
+
 // Everything the estimators need about one observation, precomputed once.
 struct Prepared {
   Ray ray;                           // base frame
@@ -319,7 +324,6 @@ RansacResult lo_ransac(const SolveProblem& problem, const std::vector<Prepared>&
   RansacResult result;
   const std::size_t count = prep.size();
   std::mt19937_64 rng(options.seed);
-  std::uniform_int_distribution<std::size_t> pick(0, count - 1);
   std::array<Transform, 8> solutions;
   Scored candidate;
 
@@ -356,22 +360,36 @@ RansacResult lo_ransac(const SolveProblem& problem, const std::vector<Prepared>&
     if (auto t = solve_from_ray_intersections(rays, point_of_ray, problem.points)) consider(*t);
   }
 
+  // Samples are three distinct, non-collinear points first, then one image of each, so a point
+  // imaged many times does not crowd the others out of the samples.
+  std::vector<std::vector<std::size_t>> by_point(problem.points.size());
+  for (std::size_t k = 0; k < count; ++k) by_point[prep[k].point].push_back(k);
+  std::vector<std::size_t> seen;
+  for (std::size_t i = 0; i < by_point.size(); ++i)
+    if (!by_point[i].empty()) seen.push_back(i);
+  if (seen.size() < 3) return result;
+  std::uniform_int_distribution<std::size_t> pick_point(0, seen.size() - 1);
+  auto pick_image = [&](std::size_t point) {
+    const std::vector<std::size_t>& images = by_point[point];
+    return images[std::uniform_int_distribution<std::size_t>(0, images.size() - 1)(rng)];
+  };
+
   int needed = options.ransac_max_iterations;
   for (int it = 0; it < options.ransac_max_iterations && it < needed; ++it) {
     ++result.iterations;
-    std::size_t a = 0, b = 0, c = 0;
+    std::size_t pa = 0, pb = 0, pc = 0;
     bool ok = false;
     for (int attempt = 0; attempt < 100 && !ok; ++attempt) {
-      a = pick(rng);
-      b = pick(rng);
-      c = pick(rng);
-      const std::size_t pa = prep[a].point, pb = prep[b].point, pc = prep[c].point;
+      pa = seen[pick_point(rng)];
+      pb = seen[pick_point(rng)];
+      pc = seen[pick_point(rng)];
       if (pa == pb || pa == pc || pb == pc) continue;
       const Eigen::Vector3d u = problem.points[pb] - problem.points[pa];
       const Eigen::Vector3d v = problem.points[pc] - problem.points[pa];
       ok = u.cross(v).norm() > 1e-3 * u.norm() * v.norm();
     }
-    if (!ok) break;
+    if (!ok) continue;
+    const std::size_t a = pick_image(pa), b = pick_image(pb), c = pick_image(pc);
     const int ns = solve_generalized_p3p({prep[a].ray, prep[b].ray, prep[c].ray},
                                          {problem.points[prep[a].point], problem.points[prep[b].point],
                                           problem.points[prep[c].point]},
@@ -386,7 +404,7 @@ RansacResult lo_ransac(const SolveProblem& problem, const std::vector<Prepared>&
       const double w3 = w * w * w;
       if (w3 >= 1.0 - 1e-12) {
         needed = it + 1;
-      } else {
+      } else if (w3 > 0.0) {
         const double k = std::log(1.0 - options.ransac_confidence) / std::log(1.0 - w3);
         needed = static_cast<int>(std::min<double>(options.ransac_max_iterations, std::ceil(k)));
       }
@@ -547,7 +565,7 @@ SolveReport fail(SolveReport report, SolveStatus status, std::string message) {
   return report;
 }
 
-SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options) {
+SolveReport solve_valid(const SolveProblem& problem, const SolveOptions& options) {
   const auto start = Clock::now();
   SolveReport report;
   report.method = options.method;
@@ -557,9 +575,6 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
     return fail(report, SolveStatus::invalid_input, "camera: " + why);
   if (!is_rigid(problem.camera_from_flange.matrix(), 1e-6))
     return fail(report, SolveStatus::invalid_input, "camera_from_flange is not a rigid transform");
-  for (std::size_t i = 0; i < problem.points.size(); ++i)
-    if (!problem.points[i].allFinite())
-      return fail(report, SolveStatus::invalid_input, "locating point " + std::to_string(i) + " is not finite");
   const NoiseModel& nm = options.noise;
   if (!(nm.pixel_sigma_px > 0) || !(nm.robot_position_sigma_mm >= 0) || !(nm.robot_orientation_sigma_deg >= 0) ||
       !std::isfinite(nm.pixel_sigma_px + nm.robot_position_sigma_mm + nm.robot_orientation_sigma_deg))
@@ -657,7 +672,13 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
     report.stats.ransac_inliers = static_cast<int>(ransac.best.inliers.size());
     pose = ransac.best.pose;
     used = ransac.best.inliers;
-    std::set<std::size_t> removed;
+    std::vector<char> in_use(count, 0), removed(count, 0);
+    for (std::size_t k : used) in_use[k] = 1;
+    auto rebuild_used = [&] {
+      used.clear();
+      for (std::size_t k = 0; k < count; ++k)
+        if (in_use[k]) used.push_back(k);
+    };
     for (int round = 0; round < static_cast<int>(2 * count + 2); ++round) {
       linearize_all(problem, prep, pose, n, lin);
       const detail::RefineResult r = refine_subset(problem, prep, lin, used, pose, true);
@@ -668,8 +689,25 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       // a high-leverage good observation has a small residual in the fit that includes it and a
       // large one in the fit that leaves it out, so neither residual alone is fair.
       const std::vector<double> stat = outlier_statistics(lin, used, count);
+      // When the data are noisier than the noise model says, every threshold would cut into good
+      // data; the median statistic of the used set (robust to the outliers themselves; chi-square
+      // with 2 dof has median 1.386) scales the threshold up, never down.
+      std::vector<double> used_stat;
+      for (std::size_t k : used)
+        if (std::isfinite(stat[k]) && stat[k] > 0.0) used_stat.push_back(stat[k]);
+      double scale2 = 1.0;
+      if (used_stat.size() >= 8) {
+        std::nth_element(used_stat.begin(), used_stat.begin() + static_cast<std::ptrdiff_t>(used_stat.size() / 2), used_stat.end());
+        // Only a clear excess counts: the median of a few dozen statistics scatters by ~25 %,
+        // and a threshold widened on noise alone would let moderate outliers through.
+        const double estimate = used_stat[used_stat.size() / 2] / 1.386;
+        scale2 = estimate > 1.5 ? estimate : 1.0;
+      }
+      report.residual_scale = std::sqrt(scale2);
+      const double limit = threshold2 * scale2;
       // Worst used observation beyond the threshold goes; one at a time, since one gross error
-      // drags the fit and inflates its neighbours' residuals.
+      // drags the fit and inflates its neighbours' residuals. After many rounds (many gross
+      // errors), everything beyond the threshold goes at once so the solve stays bounded.
       double worst = -1;
       std::size_t worst_k = 0;
       for (std::size_t k : used) {
@@ -678,23 +716,30 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
           worst_k = k;
         }
       }
-      if (worst > threshold2 && used.size() > 4) {
-        used.erase(std::find(used.begin(), used.end(), worst_k));
-        removed.insert(worst_k);
+      if (worst > limit && used.size() > 4) {
+        if (round < 20) {
+          in_use[worst_k] = 0;
+          removed[worst_k] = 1;
+        } else {
+          for (std::size_t k : used)
+            if (stat[k] > limit) in_use[k] = 0, removed[k] = 1;
+        }
+        rebuild_used();
         ++report.stats.outlier_rounds;
         continue;
       }
-      // Re-admit what RANSAC left out but the refined pose explains.
+      // Re-admit what RANSAC left out but the refined pose explains. Observations this loop
+      // rejected stay out, which keeps the loop from cycling.
       bool admitted = false;
       for (std::size_t k = 0; k < count; ++k) {
-        if (removed.count(k) || std::find(used.begin(), used.end(), k) != used.end() || !lin[k].valid) continue;
-        if (stat[k] < threshold2) {
-          used.push_back(k);
+        if (removed[k] || in_use[k] || !lin[k].valid) continue;
+        if (stat[k] < limit) {
+          in_use[k] = 1;
           admitted = true;
         }
       }
       if (!admitted) break;
-      std::sort(used.begin(), used.end());
+      rebuild_used();
     }
     std::sort(used.begin(), used.end());
     if (used.size() < 4 || distinct_points(prep, used) < 3 || 2 * used.size() < count)
@@ -715,15 +760,19 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
   const std::vector<double> stat = outlier_statistics(lin, used, count);
     for (std::size_t k = 0; k < count; ++k) {
       if (std::binary_search(used.begin(), used.end(), k) || reasons.count(k)) continue;
+      if (!lin[k].valid) {
+        reasons[k] = "at the solution the point lies behind this image's camera";
+        continue;
+      }
       char buf[160];
       std::snprintf(buf, sizeof buf, "outlier: residual %.1f sigma (studentized) exceeds %.1f sigma",
-                    std::sqrt(stat[k]), report.inlier_threshold_sigma);
+                    std::sqrt(stat[k]), report.inlier_threshold_sigma * report.residual_scale);
       std::string reason = buf;
       // A label swap shows as a ray that passes through another locating point.
       for (std::size_t j = 0; j < problem.points.size(); ++j) {
         if (j == prep[k].point) continue;
         if (ray_chi2(prep[k], pose * problem.points[j], n) < threshold2) {
-          reason += "; the ray fits locating point " + (j < problem.point_ids.size() ? problem.point_ids[j] : std::to_string(j)) +
+          reason += "; the ray fits locating point " + point_name(problem, j) +
                     " instead (point label swapped?)";
           break;
         }
@@ -748,6 +797,19 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
     return fail(report, SolveStatus::degenerate_geometry,
                 "the observations do not determine all six pose parameters (information matrix is singular)");
   Matrix6d cov = scale.asDiagonal() * scaled.inverse() * scale.asDiagonal();
+  if (options.method == SolveMethod::paper) {
+    // The paper's estimate is unweighted least squares: its covariance is the sandwich
+    // (J^T J)^-1 (sum J_k^T Sigma_k J_k) (J^T J)^-1, never smaller than the weighted one.
+    Matrix6d jtj = Matrix6d::Zero(), meat = Matrix6d::Zero();
+    for (std::size_t k : used) {
+      if (!lin[k].valid) continue;
+      jtj.noalias() += lin[k].jacobian.transpose() * lin[k].jacobian;
+      meat.noalias() += lin[k].jacobian.transpose() * lin[k].covariance * lin[k].jacobian;
+    }
+    const Vector6d js = jtj.diagonal().cwiseMax(1e-300).cwiseSqrt().cwiseInverse();
+    const Matrix6d bread = js.asDiagonal() * (js.asDiagonal() * jtj * js.asDiagonal()).inverse() * js.asDiagonal();
+    cov = bread * meat * bread;
+  }
 
   report.dof = static_cast<int>(2 * used.size()) - 6;
   report.chi2 = chi2;
@@ -787,8 +849,7 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
   }
 
   for (std::size_t i = 0; i < problem.points.size(); ++i) {
-    PointResult pr = point_result(i < problem.point_ids.size() ? problem.point_ids[i] : std::to_string(i + 1),
-                                  problem.points[i], pose, cov);
+    PointResult pr = point_result(point_name(problem, i), problem.points[i], pose, cov);
     for (std::size_t k : used) pr.observations_used += prep[k].point == i ? 1 : 0;
     report.predicted_error_mm = std::max(report.predicted_error_mm, pr.three_sigma_mm);
     report.points.push_back(pr);
@@ -841,7 +902,7 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       const double after = worst_three_sigma(cov_after, pose, problem.points);
       if (after < best.predicted_error_after_mm) {
         best.point = j;
-        best.id = j < problem.point_ids.size() ? problem.point_ids[j] : std::to_string(j + 1);
+        best.id = point_name(problem, j);
         best.predicted_error_after_mm = after;
       }
     }
@@ -854,6 +915,73 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
   report.message = summary;
   report.stats.time_us = std::chrono::duration<double, std::micro>(Clock::now() - start).count();
   return report;
+}
+
+
+// Checks what must hold for any solve, sets aside single observations that cannot be used (a
+// pixel outside the image or one the camera model cannot undistort: rejected with a reason, the
+// solve goes on without them), solves the rest, and maps the report back to the caller's indices.
+SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options) {
+  SolveReport report;
+  report.method = options.method;
+  constexpr double kMaxCoordinate = 1e7;  // mm: 10 km bounds any cell; beyond it numbers lose meaning
+  const auto invalid = [&](std::string why) { return fail(report, SolveStatus::invalid_input, std::move(why)); };
+  if (!(options.outlier_false_alarm > 0.0 && options.outlier_false_alarm < 0.5))
+    return invalid("options: outlier_false_alarm must be in (0, 0.5)");
+  if (!(options.ransac_confidence > 0.0 && options.ransac_confidence < 1.0))
+    return invalid("options: ransac_confidence must be in (0, 1)");
+  if (options.ransac_max_iterations < 1 || options.ransac_min_iterations < 0)
+    return invalid("options: ransac iterations must be positive");
+  if (options.trim_keep_fraction && !(*options.trim_keep_fraction > 0.0 && *options.trim_keep_fraction <= 1.0))
+    return invalid("options: trim_keep_fraction must be in (0, 1]");
+  for (std::size_t i = 0; i < options.points_of_interest.size(); ++i)
+    if (!options.points_of_interest[i].allFinite() || options.points_of_interest[i].cwiseAbs().maxCoeff() > kMaxCoordinate)
+      return invalid("options: point of interest " + std::to_string(i + 1) + " is not a finite coordinate");
+  for (std::size_t i = 0; i < problem.points.size(); ++i)
+    if (!problem.points[i].allFinite() || problem.points[i].cwiseAbs().maxCoeff() > kMaxCoordinate)
+      return invalid("locating point " + point_name(problem, i) + " is not a finite coordinate within 1e7 mm");
+  std::vector<std::size_t> kept;
+  std::vector<std::string> set_aside(problem.observations.size());
+  for (std::size_t k = 0; k < problem.observations.size(); ++k) {
+    const SolveObservation& o = problem.observations[k];
+    if (!o.base_from_flange.matrix().allFinite() || o.base_from_flange.translation().cwiseAbs().maxCoeff() > kMaxCoordinate)
+      return invalid("observation " + std::to_string(k) + ": the flange pose is not finite or beyond 1e7 mm");
+    if (!(o.weight >= 1e-6 && o.weight <= 1e6))
+      return invalid("observation " + std::to_string(k) + ": weight must be in [1e-6, 1e6]");
+    if (!o.pixel.allFinite()) return invalid("observation " + std::to_string(k) + ": the pixel is not finite");
+    const bool inside = o.pixel.x() >= -0.5 && o.pixel.y() >= -0.5 && o.pixel.x() <= problem.camera.width - 0.5 &&
+                        o.pixel.y() <= problem.camera.height - 0.5;
+    if (!inside) {
+      set_aside[k] = "the pixel lies outside the " + std::to_string(problem.camera.width) + " x " +
+                     std::to_string(problem.camera.height) + " image";
+      continue;
+    }
+    if (camera_model_problem(problem.camera).empty() && !undistort_pixel(problem.camera, o.pixel).converged) {
+      set_aside[k] = "the camera model cannot undistort this pixel";
+      continue;
+    }
+    kept.push_back(k);
+  }
+  if (kept.size() == problem.observations.size()) return solve_valid(problem, options);
+
+  SolveProblem sub = problem;
+  sub.observations.clear();
+  for (std::size_t k : kept) sub.observations.push_back(problem.observations[k]);
+  SolveReport r = solve_valid(sub, options);
+  std::vector<ObservationResult> all(problem.observations.size());
+  for (std::size_t k = 0; k < all.size(); ++k) {
+    all[k].index = k;
+    all[k].rejection = set_aside[k];
+    all[k].normalized_residual = std::numeric_limits<double>::infinity();
+    all[k].outlier_test = std::numeric_limits<double>::infinity();
+  }
+  for (std::size_t i = 0; i < r.observations.size(); ++i) {
+    all[kept[i]] = r.observations[i];
+    all[kept[i]].index = kept[i];
+  }
+  r.observations = std::move(all);
+  if (r.worst_observation >= 0) r.worst_observation = static_cast<int>(kept[static_cast<std::size_t>(r.worst_observation)]);
+  return r;
 }
 
 }  // namespace

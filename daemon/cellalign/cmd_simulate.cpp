@@ -40,7 +40,7 @@ int run_simulate(const SimulateArgs& a) {
   CellGeometry geometry = paper_cell_geometry();
   SimulationOptions options;
   try {
-    if (!a.geometry.empty()) geometry = parse_cell_geometry(nlohmann::json::parse(read_file_bounded(a.geometry)));
+    if (!a.geometry.empty()) geometry = parse_cell_geometry(parse_json_text(read_file_bounded(a.geometry)));
     const NoiseModel n = parse_noise(a.noise);
     options.pixel_sigma_px = n.pixel_sigma_px;
     options.robot_position_sigma_mm = n.robot_position_sigma_mm;

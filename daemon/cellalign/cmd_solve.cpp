@@ -3,6 +3,7 @@
 
 #include "cellalign/session.hpp"
 
+#include <cmath>
 #include <cstdio>
 #include <iostream>
 #include <sstream>
@@ -14,7 +15,7 @@ NoiseModel parse_noise(const std::string& text) {
   double v[3];
   char tail = 0;
   if (std::sscanf(text.c_str(), "%lf,%lf,%lf%c", &v[0], &v[1], &v[2], &tail) != 3 || !(v[0] > 0) || !(v[1] >= 0) ||
-      !(v[2] >= 0))
+      !(v[2] >= 0) || !std::isfinite(v[0] + v[1] + v[2]))
     throw CLI::ValidationError("--noise", "expected px,mm,deg (e.g. 0.1,0.1,0.02), pixel sigma > 0, got '" + text + "'");
   n.pixel_sigma_px = v[0];
   n.robot_position_sigma_mm = v[1];
@@ -118,14 +119,22 @@ int run_solve(const SolveArgs& a) {
     std::cerr << "cellalign solve: --poi takes x,y,z triples\n";
     return kExitBadInput;
   }
-  for (std::size_t i = 0; i + 2 < a.poi.size(); i += 3) options.points_of_interest.emplace_back(a.poi[i], a.poi[i + 1], a.poi[i + 2]);
+  for (std::size_t i = 0; i + 2 < a.poi.size(); i += 3) {
+    if (!std::isfinite(a.poi[i] + a.poi[i + 1] + a.poi[i + 2])) {
+      std::cerr << "cellalign solve: --poi: expected finite x,y,z\n";
+      return kExitBadInput;
+    }
+    options.points_of_interest.emplace_back(a.poi[i], a.poi[i + 1], a.poi[i + 2]);
+  }
 
   const SolveReport report = solve_workpiece_pose(problem, options);
   std::optional<TruthComparison> cmp;
   if (!a.truth.empty() && report.ok()) {
     try {
-      const auto truth = nlohmann::json::parse(read_file_bounded(a.truth));
-      const Eigen::Matrix4d m = matrix_from_json(truth.at("base_from_workpiece"), "base_from_workpiece");
+      const nlohmann::json truth = parse_json_text(read_file_bounded(a.truth));
+      if (!truth.is_object() || !truth.contains("base_from_workpiece"))
+        throw FormatError("base_from_workpiece", "missing (expected the truth.json of cellalign simulate)");
+      const Eigen::Matrix4d m = matrix_from_json(truth["base_from_workpiece"], "base_from_workpiece");
       cmp = compare_with_truth(report.base_from_workpiece, Transform(m), problem);
     } catch (const std::exception& e) {
       std::cerr << "cellalign solve: " << a.truth << ": " << e.what() << "\n";
@@ -134,7 +143,7 @@ int run_solve(const SolveArgs& a) {
   }
   if (!report.ok()) {
     std::cerr << "cellalign solve: " << to_string(report.status) << ": " << report.message << "\n";
-    return kExitSolveFailed;
+    return report.status == SolveStatus::invalid_input ? kExitBadInput : kExitSolveFailed;
   }
   nlohmann::json doc = result_to_json(report, problem);
   if (cmp) {
@@ -182,7 +191,8 @@ void add_solve_command(CLI::App& app, int& exit_code) {
   cmd->add_option("--truth", args->truth, "ground truth of a simulation (truth.json): prints the true error");
   cmd->add_option("--poi", args->poi, "points of interest x,y,z in the workpiece frame (repeatable)")
       ->delimiter(',');
-  cmd->add_option("--trim", args->trim, "keep only this fraction by ray distance (the paper's 0.8); 1 = off");
+  cmd->add_option("--trim", args->trim, "keep only this fraction by ray distance (the paper's 0.8); 1 = off")
+      ->check(CLI::Range(0.05, 1.0));
   cmd->add_option("--out", args->out, "also write the result document to this file (atomically)");
   cmd->footer(
       "Example:\n  cellalign solve job/session.json --noise 0.1,0.1,0.02 --json > result.json\n"

@@ -25,8 +25,8 @@ std::string read_file_bounded(const std::filesystem::path& path, std::size_t max
 }
 
 namespace {
-void fail(const std::string& what, const std::filesystem::path& p) {
-  throw std::runtime_error(p.string() + ": " + what + ": " + std::strerror(errno));
+[[noreturn]] void fail(const std::string& what, const std::filesystem::path& p, int error) {
+  throw std::runtime_error(p.string() + ": " + what + ": " + std::strerror(error));
 }
 }  // namespace
 
@@ -34,27 +34,30 @@ void write_file_atomic(const std::filesystem::path& path, const std::string& con
   const std::filesystem::path dir = path.has_parent_path() ? path.parent_path() : std::filesystem::path(".");
   const std::filesystem::path tmp = dir / ("." + path.filename().string() + ".tmp" + std::to_string(getpid()));
   const int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0640);
-  if (fd < 0) fail("cannot create temporary file", tmp);
+  if (fd < 0) fail("cannot create temporary file", tmp, errno);
   std::size_t done = 0;
   while (done < contents.size()) {
     const ssize_t n = ::write(fd, contents.data() + done, contents.size() - done);
     if (n < 0) {
       if (errno == EINTR) continue;
+      const int error = errno;  // close and unlink may overwrite it
       ::close(fd);
       ::unlink(tmp.c_str());
-      fail("write failed", tmp);
+      fail("write failed", tmp, error);
     }
     done += static_cast<std::size_t>(n);
   }
   if (::fsync(fd) != 0) {
+    const int error = errno;
     ::close(fd);
     ::unlink(tmp.c_str());
-    fail("fsync failed", tmp);
+    fail("fsync failed", tmp, error);
   }
   ::close(fd);
   if (::rename(tmp.c_str(), path.c_str()) != 0) {
+    const int error = errno;
     ::unlink(tmp.c_str());
-    fail("rename failed", path);
+    fail("rename failed", path, error);
   }
   const int dfd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
   if (dfd >= 0) {

@@ -2,7 +2,7 @@
 #include "commands.hpp"
 #include "files.hpp"
 
-#include <spdlog/spdlog.h>
+#include <iostream>
 
 int main(int argc, char** argv) {
   CLI::App app{"cellalign: robot-to-workpiece alignment from single-point camera images"};
@@ -18,6 +18,10 @@ int main(int argc, char** argv) {
   } catch (const CLI::ParseError& e) {
     const int rc = app.exit(e);
     return rc == 0 ? 0 : cellalign::cli::kExitBadInput;
+  } catch (const std::exception& e) {
+    // Commands report their own errors; this is the last line against anything they missed.
+    std::cerr << "cellalign: internal error: " << e.what() << "\n";
+    return cellalign::cli::kExitSolveFailed;
   }
   return exit_code;
 }

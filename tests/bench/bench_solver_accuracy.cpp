@@ -5,6 +5,7 @@
 #include "cellalign/simulation.hpp"
 #include "cellalign/solver.hpp"
 
+#include <Eigen/Cholesky>
 #include <algorithm>
 #include <cstdio>
 #include <cstdlib>
@@ -19,6 +20,7 @@ struct TrialError {
   bool solved = false;
   double rotation_deg = 0, translation_mm = 0, point_rms_mm = 0;
   int covered = 0, points = 0;  // true point error within predicted 3 sigma
+  double mahalanobis2 = 0.0;    // sum over points of e^T Cov^-1 e (chi-square, 3 dof, if calibrated)
   bool flagged_outlier = false;
 };
 
@@ -34,6 +36,8 @@ TrialError evaluate(const SimulatedCell& cell, const SolveProblem& problem, cons
     sum += d * d;
     ++e.points;
     e.covered += d <= r.points[i].three_sigma_mm ? 1 : 0;
+    const Eigen::Vector3d err = r.base_from_workpiece * problem.points[i] - cell.base_from_workpiece * problem.points[i];
+    e.mahalanobis2 += err.dot(r.points[i].covariance.ldlt().solve(err));
   }
   e.point_rms_mm = std::sqrt(sum / static_cast<double>(problem.points.size()));
   for (std::size_t k = 0; k < r.observations.size(); ++k)
@@ -258,6 +262,21 @@ int main(int argc, char** argv) {
     bar("minimal-3x4", ok3 >= 0.98 * trials, what);
   }
   {
+    // Calibration, sharper than coverage: the mean squared Mahalanobis distance of the true point
+    // errors is 3 (chi-square, 3 dof) when the covariance is right; 15 % allows the sampling
+    // scatter of 200 trials of correlated points.
+    for (const auto& [name, es] : {std::pair{"6 images", &r6}, std::pair{"24 images", &r24}}) {
+      double sum = 0;
+      int n = 0;
+      for (const TrialError& e : *es) {
+        sum += e.mahalanobis2;
+        n += e.points;
+      }
+      char what[160];
+      std::snprintf(what, sizeof what, "calibration %s: mean squared Mahalanobis point error %.2f (3 expected, 2.55..3.45)",
+                    name, sum / std::max(n, 1));
+      bar(std::string("calib-").append(name[0] == '6' ? "6" : "24").c_str(), sum / n >= 2.55 && sum / n <= 3.45, what);
+    }
     int covered = 0, points = 0;
     for (const auto* es : {&r6, &r24, &m4, &m3})
       for (const TrialError& e : *es) {

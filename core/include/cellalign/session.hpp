@@ -74,10 +74,14 @@ struct Session {
 Session parse_session(const nlohmann::json& document);
 // Parses text first; a syntax error is a FormatError naming the byte offset. Throws FormatError.
 Session parse_session_text(const std::string& text);
+// The JSON parser every file of the project goes through: a syntax error names the byte offset,
+// numbers that do not fit a double, duplicate keys and nesting deeper than 64 levels are refused
+// (deep nesting would otherwise overflow the stack in nlohmann's recursive copy). Throws FormatError.
+nlohmann::json parse_json_text(const std::string& text);
 // The session in contract form (round-trips through parse_session). Throws only std::bad_alloc.
 nlohmann::json session_to_json(const Session& session);
 
-// The 4x4 row-major array form used by the contract.
+// The 4x4 row-major array form used by the contract. Throws only std::bad_alloc.
 nlohmann::json matrix_to_json(const Eigen::Matrix4d& m);
 // Throws FormatError naming `path` when the value is not a 4x4 array of finite numbers.
 Eigen::Matrix4d matrix_from_json(const nlohmann::json& value, const std::string& path);

@@ -10,9 +10,9 @@
 //  3. Ceres refinement of the pixel reprojection error with the full distortion model, each
 //     residual whitened by its own 2x2 covariance (pixel noise + robot pose noise through the
 //     projection Jacobian): the maximum-likelihood estimate under the noise model;
-//  4. statistical outlier decision: an observation whose normalized residual exceeds the
-//     chi-square threshold is rejected (the worst first, then refit), a rejected one that fits
-//     again is re-admitted;
+//  4. statistical outlier decision: an observation whose studentized residual exceeds the
+//     chi-square threshold is rejected (the worst first, then refit); one RANSAC left out that
+//     the refined pose explains is admitted;
 //  5. covariance of the six pose parameters, predicted error at every locating point and point of
 //     interest, and guidance on which point to image once more.
 // Method paper runs the paper's pipeline faithfully: linear (eq. 5), SVD projection, linear t
@@ -154,7 +154,10 @@ struct SolveReport {
   double variance_factor = 0.0;            // chi2 / dof
   bool noise_model_consistent = true;
   bool covariance_inflated = false;
-  double inlier_threshold_sigma = 0.0;     // normalized residual threshold
+  double inlier_threshold_sigma = 0.0;     // outlier test threshold from the noise model
+  // Robust residual scale relative to the noise model (median test statistic); >= 1. The
+  // outlier threshold is inlier_threshold_sigma * residual_scale.
+  double residual_scale = 1.0;
   std::vector<ObservationResult> observations;
   std::vector<PointResult> points;
   std::vector<PointResult> points_of_interest;
@@ -166,7 +169,8 @@ struct SolveReport {
 };
 
 // Never throws: every failure is a status with a message (an allocation failure is reported as
-// internal_error).
+// internal_error). An observation whose pixel lies outside the image or cannot be undistorted is
+// set aside with a reason and the solve goes on without it.
 SolveReport solve_workpiece_pose(const SolveProblem& problem, const SolveOptions& options) noexcept;
 
 // The result document (cellalign.result/1 plus our extensions). Throws only std::bad_alloc.
