@@ -1,6 +1,7 @@
 #include "cellalign/simulation.hpp"
 
 #include <algorithm>
+#include <cmath>
 #include <random>
 #include <stdexcept>
 
@@ -98,6 +99,7 @@ SimulatedCell simulate_cell(const CellGeometry& g, const SimulationOptions& o) {
         const double mv = o.image_margin + (1.0 - 2.0 * o.image_margin) * uni(rng);
         const Eigen::Vector2d pixel(mu * g.camera.width, mv * g.camera.height);
         const UndistortReport u = undistort_pixel(g.camera, pixel);
+        if (!u.converged) throw std::invalid_argument("simulate_cell: the camera model cannot undistort the chosen pixel");
         const double depth = g.working_distance_mm + o.depth_variation_mm * (2.0 * uni(rng) - 1.0);
         const Eigen::Vector3d p_cam = depth * Eigen::Vector3d(u.normalized.x(), u.normalized.y(), 1.0);
         const Transform base_from_camera = make_transform(base_from_camera_r, x_base - base_from_camera_r * p_cam);
@@ -106,6 +108,8 @@ SimulatedCell simulate_cell(const CellGeometry& g, const SimulationOptions& o) {
       const Transform camera_from_base = g.camera_from_flange * true_base_from_flange.inverse();
       const auto pixel = project(g.camera, camera_from_base * x_base);
       if (!pixel) throw std::invalid_argument("simulate_cell: point " + g.points[i].id + " is behind the camera");
+      if (pixel->x() < 0 || pixel->y() < 0 || pixel->x() > g.camera.width - 1 || pixel->y() > g.camera.height - 1)
+        throw std::invalid_argument("simulate_cell: point " + g.points[i].id + " falls outside the image at its nominal pose");
 
       // The robot reports a pose off by its absolute accuracy; the detector adds pixel noise.
       const Eigen::Vector3d w = deg_to_rad(o.robot_orientation_sigma_deg) *
@@ -134,6 +138,8 @@ SimulatedCell simulate_cell(const CellGeometry& g, const SimulationOptions& o) {
     if (spec.observation >= 0) {
       k = static_cast<std::size_t>(spec.observation);
       if (k >= count) throw std::invalid_argument("simulate_cell: outlier observation index out of range");
+      if (cell.outlier_of_observation[k] >= 0)
+        throw std::invalid_argument("simulate_cell: two outliers on observation " + std::to_string(k));
     } else {
       std::vector<std::size_t> free;
       for (std::size_t c = 0; c < count; ++c)
@@ -169,29 +175,35 @@ CellGeometry parse_cell_geometry(const nlohmann::json& doc) {
   g.points = s.points;
   if (!doc.contains("base_from_workpiece")) throw FormatError("base_from_workpiece", "missing (expected a 4x4 matrix)");
   const Eigen::Matrix4d m = matrix_from_json(doc["base_from_workpiece"], "base_from_workpiece");
-  if (!is_rigid(m, 1e-6)) throw FormatError("base_from_workpiece", "expected a rigid transform (orthonormal rotation, last row 0 0 0 1)");
+  if (!is_rigid(m, 1e-6))
+    throw FormatError("base_from_workpiece", "expected a rigid transform (rotation orthonormal to 1e-6, last row 0 0 0 1), got " +
+                                                 matrix_to_json(m).dump());
   g.base_from_workpiece = Transform(m);
   if (!doc.contains("nominal_flange_poses") || !doc["nominal_flange_poses"].is_array())
     throw FormatError("nominal_flange_poses", "missing (expected one {x,y,z,a,b,c} per locating point)");
   const auto& poses = doc["nominal_flange_poses"];
   if (poses.size() != g.points.size())
-    throw FormatError("nominal_flange_poses", "expected " + std::to_string(g.points.size()) + " poses, got " + std::to_string(poses.size()));
+    throw FormatError("nominal_flange_poses", "expected " + std::to_string(g.points.size()) +
+                                                  " poses (one per locating point), got " + std::to_string(poses.size()));
   for (std::size_t i = 0; i < poses.size(); ++i) {
     KukaPose p;
     double* fields[6] = {&p.x, &p.y, &p.z, &p.a, &p.b, &p.c};
     const char* names[6] = {"x", "y", "z", "a", "b", "c"};
     for (int f = 0; f < 6; ++f) {
       const std::string path = "nominal_flange_poses[" + std::to_string(i) + "]." + names[f];
-      if (!poses[i].is_object() || !poses[i].contains(names[f]) || !poses[i][names[f]].is_number())
-        throw FormatError(path, "expected a number");
-      *fields[f] = poses[i][names[f]].get<double>();
-      if (!std::isfinite(*fields[f])) throw FormatError(path, "expected a finite number");
+      if (!poses[i].is_object() || !poses[i].contains(names[f]))
+        throw FormatError(path, "missing (expected a number)");
+      const nlohmann::json& v = poses[i][names[f]];
+      if (!v.is_number()) throw FormatError(path, "expected a number, got " + v.dump().substr(0, 60));
+      *fields[f] = v.get<double>();
+      if (!std::isfinite(*fields[f])) throw FormatError(path, "expected a finite number, got " + v.dump());
     }
     g.nominal_flange_poses.push_back(p);
   }
   if (doc.contains("working_distance_mm")) {
     const auto& w = doc["working_distance_mm"];
-    if (!w.is_number() || !(w.get<double>() > 0)) throw FormatError("working_distance_mm", "expected a positive number");
+    if (!w.is_number() || !(w.get<double>() > 0) || !std::isfinite(w.get<double>()))
+      throw FormatError("working_distance_mm", "expected a positive number, got " + w.dump().substr(0, 60));
     g.working_distance_mm = w.get<double>();
   }
   return g;

@@ -72,17 +72,15 @@ std::string format_double(double value) {
 }  // namespace
 
 Eigen::Vector2d distort_normalized(const CameraModel& camera, const Eigen::Vector2d& undistorted) noexcept {
-  const double x = undistorted.x();
-  const double y = undistorted.y();
-  const RadialTerms t = radial_terms(camera, undistorted);
-  const double xy2 = 2.0 * x * y;
-  return {x * t.factor + camera.p1 * xy2 + camera.p2 * (t.r2 + 2.0 * x * x),
-          y * t.factor + camera.p1 * (t.r2 + 2.0 * y * y) + camera.p2 * xy2};
+  Eigen::Vector2d d;
+  distort_normalized_t(camera, undistorted.x(), undistorted.y(), d.x(), d.y());
+  return d;
 }
 
 Eigen::Vector2d pixel_from_normalized(const CameraModel& camera, const Eigen::Vector2d& normalized) noexcept {
-  const Eigen::Vector2d d = distort_normalized(camera, normalized);
-  return {camera.fx * d.x() + camera.skew * d.y() + camera.cx, camera.fy * d.y() + camera.cy};
+  Eigen::Vector2d pixel;
+  pixel_from_normalized_t(camera, normalized.x(), normalized.y(), pixel.x(), pixel.y());
+  return pixel;
 }
 
 std::optional<Eigen::Vector2d> project(const CameraModel& camera, const Eigen::Vector3d& point_camera) noexcept {

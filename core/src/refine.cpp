@@ -31,14 +31,10 @@ struct WhitenedReprojection {
     T xc[3];
     for (int i = 0; i < 3; ++i) xc[i] = T(r(i, 0)) * xb[0] + T(r(i, 1)) * xb[1] + T(r(i, 2)) * xb[2] + T(t(i));
     if (!(xc[2] > T(1e-9))) return false;
-    const T x = xc[0] / xc[2];
-    const T y = xc[1] / xc[2];
-    const T r2 = x * x + y * y;
-    const T radial = T(1.0) + r2 * (T(camera_.k1) + r2 * (T(camera_.k2) + r2 * T(camera_.k3)));
-    const T xd = x * radial + T(2.0 * camera_.p1) * x * y + T(camera_.p2) * (r2 + T(2.0) * x * x);
-    const T yd = y * radial + T(camera_.p1) * (r2 + T(2.0) * y * y) + T(2.0 * camera_.p2) * x * y;
-    const T du = T(camera_.fx) * xd + T(camera_.skew) * yd + T(camera_.cx) - T(obs_.pixel.x());
-    const T dv = T(camera_.fy) * yd + T(camera_.cy) - T(obs_.pixel.y());
+    T u, v;
+    pixel_from_normalized_t(camera_, xc[0] / xc[2], xc[1] / xc[2], u, v);
+    const T du = u - T(obs_.pixel.x());
+    const T dv = v - T(obs_.pixel.y());
     residual[0] = T(obs_.whitening(0, 0)) * du + T(obs_.whitening(0, 1)) * dv;
     residual[1] = T(obs_.whitening(1, 0)) * du + T(obs_.whitening(1, 1)) * dv;
     return true;

@@ -33,6 +33,24 @@ struct UndistortReport {
   bool converged = false;
 };
 
+// The one definition of the model, for any scalar type (double here, ceres::Jet in the
+// refinement's cost functor): normalized (x, y) to distorted (xd, yd), and to pixels (u, v).
+template <typename T>
+void distort_normalized_t(const CameraModel& c, const T& x, const T& y, T& xd, T& yd) {
+  const T r2 = x * x + y * y;
+  const T radial = T(1.0) + r2 * (T(c.k1) + r2 * (T(c.k2) + r2 * T(c.k3)));  // Horner, as OpenCV
+  const T xy2 = T(2.0) * x * y;
+  xd = x * radial + T(c.p1) * xy2 + T(c.p2) * (r2 + T(2.0) * x * x);
+  yd = y * radial + T(c.p1) * (r2 + T(2.0) * y * y) + T(c.p2) * xy2;
+}
+template <typename T>
+void pixel_from_normalized_t(const CameraModel& c, const T& x, const T& y, T& u, T& v) {
+  T xd, yd;
+  distort_normalized_t(c, x, y, xd, yd);
+  u = T(c.fx) * xd + T(c.skew) * yd + T(c.cx);
+  v = T(c.fy) * yd + T(c.cy);
+}
+
 // Applies the distortion to normalized coordinates.
 Eigen::Vector2d distort_normalized(const CameraModel& camera, const Eigen::Vector2d& undistorted) noexcept;
 

@@ -29,6 +29,7 @@ struct CellGeometry {
 // The paper's cell: Table 1 points, Table 4 flange poses (pose 6 with y = -1338.22), its K and
 // distortion, the TRITOP reference frame as ground truth, and a hand-eye chosen so that those
 // poses see their points at the paper's working distance (see docs/simulation.md).
+// Throws only std::bad_alloc.
 CellGeometry paper_cell_geometry();
 
 struct OutlierSpec {
@@ -60,7 +61,7 @@ struct SimulatedCell {
 };
 
 // Throws std::invalid_argument for unusable options (no points, images_per_point < 1, an
-// outlier index out of range).
+// outlier index out of range or used twice, a point that falls outside the image).
 SimulatedCell simulate_cell(const CellGeometry& geometry, const SimulationOptions& options);
 
 // Geometry from a JSON document: camera, hand_eye, locating_points as in the session contract,
@@ -68,7 +69,7 @@ SimulatedCell simulate_cell(const CellGeometry& geometry, const SimulationOption
 // optional "working_distance_mm". Throws FormatError.
 CellGeometry parse_cell_geometry(const nlohmann::json& document);
 
-// Ground truth as JSON (written beside the simulated session).
+// Ground truth as JSON (written beside the simulated session). Throws only std::bad_alloc.
 nlohmann::json simulation_truth_to_json(const SimulatedCell& cell);
 
 }  // namespace cellalign
