@@ -17,8 +17,9 @@ file(GLOB CELLALIGN_BENCHES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/bench/
 foreach(bench_source ${CELLALIGN_BENCHES})
   get_filename_component(bench_name ${bench_source} NAME_WE)
   add_executable(${bench_name} ${bench_source})
+  # OpenCV for the baselines the detector bench measures itself against (contours, blob detector).
   target_link_libraries(${bench_name} PRIVATE cellalign_core cellalign_sim benchmark::benchmark
-    cellalign_warnings)
+    opencv_core opencv_imgproc opencv_features2d cellalign_warnings)
 endforeach()
 
 # The solver's accuracy bars (a table on stdout; fails when a bar is missed). Not a timing test.
