@@ -34,6 +34,8 @@ nlohmann::json result_to_json(const SolveReport& report, const SolveProblem& pro
   j["message"] = report.message;
   j["method"] = report.method == SolveMethod::paper ? "paper" : "robust";
   j["base_from_workpiece"] = matrix_to_json(report.base_from_workpiece.matrix());
+  // With a rail the solve works in the rail's world frame (docs/session-format.md).
+  j["frame"] = problem.frame;
   const KukaPose& k = report.base_from_workpiece_kuka;
   j["base_from_workpiece_kuka"] = {{"x", k.x}, {"y", k.y}, {"z", k.z}, {"a", k.a}, {"b", k.b}, {"c", k.c}};
   j["rms_px"] = report.rms_px;

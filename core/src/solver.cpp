@@ -34,6 +34,7 @@ const char* to_string(SolveStatus status) noexcept {
 
 SolveProblem solve_problem_from_session(const Session& session) {
   SolveProblem problem;
+  if (session.rail) problem.frame = "rail_world";
   problem.camera = session.camera;
   problem.camera_from_flange = session.camera_from_flange;
   for (const LocatingPoint& p : session.points) {
@@ -43,14 +44,13 @@ SolveProblem solve_problem_from_session(const Session& session) {
   for (std::size_t k = 0; k < session.observations.size(); ++k) {
     const Observation& o = session.observations[k];
     const std::string path = "observations[" + std::to_string(k) + "]";
-    if (!o.pixel) {
-      throw FormatError(path + ".pixel",
-                        "missing: this build solves from detected centres only (an image-only observation needs the "
-                        "target detector)");
-    }
     SolveObservation s;
     s.point = o.point;
-    s.pixel = *o.pixel;
+    if (o.pixel) {
+      s.pixel = *o.pixel;
+    } else {
+      s.set_aside_reason = "no detected centre: the image was not detected (or detection refused it)";
+    }
     s.weight = o.weight.value_or(1.0);
     s.base_from_flange = o.base_from_flange;
     if (session.rail) {
@@ -948,6 +948,10 @@ SolveReport solve_impl(const SolveProblem& problem, const SolveOptions& options)
       return invalid("observation " + std::to_string(k) + ": the flange pose is not finite or beyond 1e7 mm");
     if (!(o.weight >= 1e-6 && o.weight <= 1e6))
       return invalid("observation " + std::to_string(k) + ": weight must be in [1e-6, 1e6]");
+    if (!o.set_aside_reason.empty()) {
+      set_aside[k] = o.set_aside_reason;
+      continue;
+    }
     if (!o.pixel.allFinite()) return invalid("observation " + std::to_string(k) + ": the pixel is not finite");
     const bool inside = o.pixel.x() >= -0.5 && o.pixel.y() >= -0.5 && o.pixel.x() <= problem.camera.width - 0.5 &&
                         o.pixel.y() <= problem.camera.height - 0.5;

@@ -7,6 +7,9 @@
 #include <stdexcept>
 #include <unistd.h>
 
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
 namespace cellalign::cli {
 
 std::string read_file_bounded(const std::filesystem::path& path, std::size_t max_bytes) {
@@ -64,6 +67,30 @@ void write_file_atomic(const std::filesystem::path& path, const std::string& con
     ::fsync(dfd);
     ::close(dfd);
   }
+}
+
+GreyImage read_grey_image(const std::filesystem::path& path) {
+  // Bounded like every input: a frame of this camera class is a few MB.
+  const std::string bytes = read_file_bounded(path, 256u << 20);
+  cv::Mat img;
+  try {
+    img = cv::imdecode(cv::Mat(1, static_cast<int>(bytes.size()), CV_8U, const_cast<char*>(bytes.data())),
+                       cv::IMREAD_UNCHANGED);
+    if (!img.empty() && img.channels() == 3) cv::cvtColor(img, img, cv::COLOR_BGR2GRAY);
+    if (!img.empty() && img.channels() == 4) cv::cvtColor(img, img, cv::COLOR_BGRA2GRAY);
+  } catch (const cv::Exception& e) {
+    throw std::runtime_error(path.string() + ": cannot decode the image: " + e.what());
+  }
+  if (img.empty() || img.channels() != 1 || (img.depth() != CV_8U && img.depth() != CV_16U))
+    throw std::runtime_error(path.string() + ": not an 8- or 16-bit grey PNG or PGM");
+  GreyImage out;
+  out.width = img.cols;
+  out.height = img.rows;
+  out.bytes_per_pixel = static_cast<int>(img.elemSize());
+  const std::size_t row = static_cast<std::size_t>(img.cols) * img.elemSize();
+  out.pixels.resize(row * static_cast<std::size_t>(img.rows));
+  for (int r = 0; r < img.rows; ++r) std::memcpy(out.pixels.data() + row * static_cast<std::size_t>(r), img.ptr(r), row);
+  return out;
 }
 
 }  // namespace cellalign::cli

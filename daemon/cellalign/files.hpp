@@ -1,6 +1,8 @@
 // File helpers of the command-line tool: bounded reads and atomic writes.
 #pragma once
 
+#include "cellalign/image.hpp"
+
 #include <cstddef>
 #include <filesystem>
 #include <string>
@@ -13,6 +15,10 @@ std::string read_file_bounded(const std::filesystem::path& path, std::size_t max
 // Writes through a temporary file in the same directory, fsync, rename, fsync of the directory,
 // so a crash leaves either the old or the new file, never half of one. Throws std::runtime_error.
 void write_file_atomic(const std::filesystem::path& path, const std::string& contents);
+
+// Reads a PNG or PGM, 8- or 16-bit grey (colour is converted to grey). Throws std::runtime_error
+// naming the file when it cannot be read or is not an image.
+GreyImage read_grey_image(const std::filesystem::path& path);
 
 // Exit codes shared by every subcommand.
 inline constexpr int kExitOk = 0;

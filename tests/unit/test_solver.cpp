@@ -107,21 +107,34 @@ TEST(Solver, FlagsSwappedLabelAndOffsetCentre) {
 }
 
 TEST(Solver, RailFoldsIntoWorldFrame) {
-  // The same cell seen from a robot moved along a rail: reported base poses shift by -e along the
-  // rail, the solve (in the rail's world frame) gives the same answer.
+  // The same cell seen from a robot on a rail: world_from_base(e) = Translation(direction * e) *
+  // world_from_base_at_zero. The simulated poses are world poses; the session carries base poses
+  // base_from_flange = inverse(world_from_base(e)) * world_from_flange. The solve, in the world
+  // frame, must give the simulated world_from_workpiece exactly (noise-free data).
   SimulatedCell cell = make_cell(2, 5, 0, 0, 0);
   Session s = cell.session;
   s.rail = LinearRail{};
-  s.rail->direction = Eigen::Vector3d(1, 0, 0);
+  s.rail->direction = Eigen::Vector3d(0.8, 0.6, 0.0);
+  s.rail->world_from_base_at_zero =
+      make_transform(so3_exp(Eigen::Vector3d(0.01, -0.02, 0.3)), Eigen::Vector3d(250.0, -40.0, 12.0));
   for (std::size_t k = 0; k < s.observations.size(); ++k) {
-    const double e = 100.0 * static_cast<double>(k);
+    const double e = 150.0 * static_cast<double>(k) - 400.0;
     s.observations[k].external_axis = e;
-    s.observations[k].base_from_flange.pretranslate(Eigen::Vector3d(-e, 0, 0));
+    Transform world_from_base = s.rail->world_from_base_at_zero;
+    world_from_base.pretranslate(s.rail->direction * e);
+    s.observations[k].base_from_flange = world_from_base.inverse() * cell.session.observations[k].base_from_flange;
   }
   const SolveProblem problem = solve_problem_from_session(s);
   const SolveReport r = solve_workpiece_pose(problem, {});
   ASSERT_TRUE(r.ok()) << r.message;
   EXPECT_LT((r.base_from_workpiece.translation() - cell.base_from_workpiece.translation()).norm(), 1e-6);
+  EXPECT_LT(rotation_angle_between(r.base_from_workpiece.linear(), cell.base_from_workpiece.linear()), 1e-9);
+  // Dropping the rail makes the same data inconsistent: the folding is what makes it solvable.
+  Session no_rail = s;
+  no_rail.rail.reset();
+  for (auto& o : no_rail.observations) o.external_axis.reset();
+  const SolveReport wrong = solve_workpiece_pose(solve_problem_from_session(no_rail), {});
+  EXPECT_FALSE(wrong.ok() && (wrong.base_from_workpiece.translation() - cell.base_from_workpiece.translation()).norm() < 1.0);
 }
 
 TEST(Solver, ClearFailures) {

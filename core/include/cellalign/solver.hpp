@@ -72,9 +72,16 @@ struct SolveObservation {
   Transform base_from_flange = Transform::Identity();  // in the solve frame (rail: world)
   Eigen::Vector2d pixel = Eigen::Vector2d::Zero();     // distorted pixel coordinates
   double weight = 1.0;
+  // Non-empty when this observation cannot take part (no detected centre, detection refused):
+  // it is reported as not used with this reason, and the solve goes on without it.
+  std::string set_aside_reason;
 };
 
 struct SolveProblem {
+  // The frame the poses and the result are in: "base" (the robot base), or "rail_world" when the
+  // robot is on a rail and base_from_flange / base_from_workpiece are world_from_flange /
+  // world_from_workpiece of the rail's world frame.
+  std::string frame = "base";
   CameraModel camera;
   Transform camera_from_flange = Transform::Identity();
   std::vector<Eigen::Vector3d> points;  // workpiece frame
@@ -82,8 +89,9 @@ struct SolveProblem {
   std::vector<SolveObservation> observations;
 };
 
-// The solve problem of a session: rail positions folded into world_from_flange. Throws
-// FormatError naming the observation when one has no pixel (only an image to detect).
+// The solve problem of a session: rail positions folded into world_from_flange. An observation
+// without a pixel (only an image that was not detected) is set aside with a reason. Throws
+// FormatError naming the observation when a rail position is missing.
 SolveProblem solve_problem_from_session(const Session& session);
 
 enum class SolveStatus {

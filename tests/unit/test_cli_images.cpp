@@ -1,0 +1,109 @@
+// Image-only sessions: frames rendered at the simulated cell's true poses, the session gives
+// `image` and no `pixel`, and `cellalign solve` detects every centre before it solves.
+#include "cellalign/render.hpp"
+#include "cellalign/render_scenes.hpp"
+#include "cellalign/simulation.hpp"
+
+#include <gtest/gtest.h>
+#include <opencv2/imgcodecs.hpp>
+
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <sys/wait.h>
+#include <unistd.h>
+
+namespace fs = std::filesystem;
+using namespace cellalign;
+
+namespace {
+
+struct CliResult {
+  int exit_code = -1;
+  std::string out;
+};
+
+CliResult run_cli(const std::string& args) {
+  CliResult r;
+  FILE* p = popen((std::string(CELLALIGN_CLI) + " " + args + " 2>/dev/null").c_str(), "r");
+  if (!p) return r;
+  char buf[4096];
+  std::size_t n = 0;
+  while ((n = fread(buf, 1, sizeof buf, p)) > 0) r.out.append(buf, n);
+  const int status = pclose(p);
+  r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+  return r;
+}
+
+// The ring target of point i as the camera of observation k truly sees it: the workpiece's
+// locating points lie on the plane y = const of the workpiece frame, its normal turned to face
+// the camera.
+Transform camera_from_target(const SimulatedCell& cell, std::size_t k) {
+  const Observation& o = cell.session.observations[k];
+  const Transform camera_from_base = cell.session.camera_from_flange * cell.true_base_from_flange[k].inverse();
+  const Eigen::Vector3d x = cell.base_from_workpiece * cell.session.points[o.point].xyz;
+  Eigen::Vector3d n = cell.base_from_workpiece.linear() * Eigen::Vector3d::UnitY();
+  const Eigen::Vector3d camera_centre = camera_from_base.inverse().translation();
+  if (n.dot(camera_centre - x) < 0) n = -n;
+  Eigen::Matrix3d r;
+  r.col(2) = n;
+  r.col(0) = n.unitOrthogonal();
+  r.col(1) = n.cross(r.col(0));
+  return camera_from_base * make_transform(r, x);
+}
+
+}  // namespace
+
+TEST(CliImages, SolveDetectsImageOnlyObservations) {
+  const fs::path dir = fs::temp_directory_path() / ("cellalign_test_images_" + std::to_string(getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  SimulationOptions so;
+  so.seed = 12;
+  SimulatedCell cell = simulate_cell(paper_cell_geometry(), so);
+  double worst_detection_px = 0.0;
+  for (std::size_t k = 0; k < cell.session.observations.size(); ++k) {
+    RenderScene scene;
+    scene.camera = cell.session.camera;
+    scene.camera_from_target = camera_from_target(cell, k);
+    scene.target.kind = TargetModel::Kind::ring;
+    scene.target.edge_radii_mm = {3.0, 2.0, 1.0};
+    scene.blur_sigma_px = 1.0;
+    scene.noise_grey = 2.0;
+    scene.seed = 100 + k;
+    const RenderedFrame frame = render_frame(scene);
+    ASSERT_TRUE(frame.centre_in_view);
+    worst_detection_px = std::max(worst_detection_px, (frame.true_centre_px - cell.true_pixel[k]).norm());
+    const cv::Mat img(frame.image.height, frame.image.width, CV_8U, const_cast<std::uint8_t*>(frame.image.pixels.data()));
+    const std::string name = "frame_" + std::to_string(k) + ".png";
+    ASSERT_TRUE(cv::imwrite((dir / name).string(), img));
+    cell.session.observations[k].image = name;
+    cell.session.observations[k].pixel.reset();
+  }
+  // The renderer's centre is the simulator's true pixel: both project the same point.
+  EXPECT_LT(worst_detection_px, 1e-6);
+  // One observation points at a file that is not an image: set aside with a reason, not fatal.
+  {
+    std::ofstream(dir / "broken.png") << "not an image";
+    Observation extra = cell.session.observations[0];
+    extra.image = "broken.png";
+    cell.session.observations.push_back(extra);
+  }
+  nlohmann::json doc = session_to_json(cell.session);
+  doc["target"] = {{"kind", "ring"}, {"edge_radii_mm", {3.0, 2.0, 1.0}}};
+  std::ofstream(dir / "session.json") << doc.dump(1);
+  std::ofstream(dir / "truth.json") << simulation_truth_to_json(cell).dump(1);
+
+  const CliResult r = run_cli("solve " + (dir / "session.json").string() + " --json --truth " + (dir / "truth.json").string());
+  ASSERT_EQ(r.exit_code, 0);
+  const nlohmann::json result = nlohmann::json::parse(r.out);
+  const auto& obs = result["observations"];
+  ASSERT_EQ(obs.size(), 7u);
+  for (std::size_t k = 0; k < 6; ++k) EXPECT_TRUE(obs[k]["used"].get<bool>()) << k;
+  EXPECT_FALSE(obs[6]["used"].get<bool>());
+  EXPECT_FALSE(obs[6]["rejection"].get<std::string>().empty());
+  // Detection adds little to the robot's error: the same few tenths of a mm as from exact pixels.
+  EXPECT_LT(result["ground_truth"]["point_rms_error_mm"].get<double>(), 1.5);
+  EXPECT_LT(result["rms_px"].get<double>(), 15.0);
+  fs::remove_all(dir);
+}
