@@ -1,5 +1,7 @@
 #include "cellalign/simulation.hpp"
 
+#include "cellalign/render_scenes.hpp"
+
 #include <algorithm>
 #include <cmath>
 #include <random>
@@ -9,16 +11,7 @@ namespace cellalign {
 
 CellGeometry paper_cell_geometry() {
   CellGeometry g;
-  g.camera.width = 2448;
-  g.camera.height = 2050;
-  g.camera.fx = 7060.384;
-  g.camera.fy = 7058.370;
-  g.camera.cx = 1203.062;
-  g.camera.cy = 1071.345;
-  g.camera.k1 = -0.374;
-  g.camera.k2 = 0.218;
-  g.camera.p1 = -0.00145;
-  g.camera.p2 = 0.00129;
+  g.camera = paper_scene_camera();  // the paper's Zhang calibration
 
   // Table 1 (workpiece frame, mm).
   const double pts[6][3] = {{376.748, -1453.768, 432.573}, {668.369, -1432.380, 485.868},

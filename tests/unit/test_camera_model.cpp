@@ -1,4 +1,5 @@
 #include "cellalign/camera_model.hpp"
+#include "cellalign/render_scenes.hpp"
 
 #include <gtest/gtest.h>
 
@@ -14,22 +15,7 @@ namespace cellalign {
 namespace {
 
 // Industrial camera of the paper (2448 x 2050, long lens, moderate barrel distortion).
-CameraModel paper_camera() {
-  CameraModel c;
-  c.width = 2448;
-  c.height = 2050;
-  c.fx = 7060.384;
-  c.fy = 7058.370;
-  c.skew = 0.0;
-  c.cx = 1203.062;
-  c.cy = 1071.345;
-  c.k1 = -0.374;
-  c.k2 = 0.218;
-  c.p1 = -0.00145;
-  c.p2 = 0.00129;
-  c.k3 = 0.0;
-  return c;
-}
+CameraModel paper_camera() { return paper_scene_camera(); }
 
 // Strong wide-angle distortion. The focal length is 1400 rather than 1000: with f = 1000 the
 // image corners (distorted radius 1.10) lie beyond the maximum 0.907 that r * radial(r^2)

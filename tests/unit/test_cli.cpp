@@ -1,5 +1,6 @@
 // The cellalign command line end to end: simulate, solve, exit codes, the result contract.
 #include "cellalign/session.hpp"
+#include "cli_runner.hpp"
 
 #include <gtest/gtest.h>
 
@@ -14,24 +15,8 @@ namespace fs = std::filesystem;
 
 namespace {
 
-struct CliRun {
-  int exit_code = -1;
-  std::string out;
-};
-
-// Runs the tool with stdout captured (stderr to a file so the tests do not depend on its text).
-CliRun run(const std::string& args) {
-  const std::string cmd = std::string(CELLALIGN_CLI) + " " + args + " 2>/dev/null";
-  CliRun r;
-  FILE* p = popen(cmd.c_str(), "r");
-  if (!p) return r;
-  char buf[4096];
-  std::size_t n = 0;
-  while ((n = fread(buf, 1, sizeof buf, p)) > 0) r.out.append(buf, n);
-  const int status = pclose(p);
-  r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
-  return r;
-}
+using cellalign::testing::CliRun;
+CliRun run(const std::string& args) { return cellalign::testing::run_cli(args); }
 
 fs::path temp_dir(const std::string& name) {
   const fs::path d = fs::temp_directory_path() / ("cellalign_test_cli_" + name + "_" + std::to_string(getpid()));

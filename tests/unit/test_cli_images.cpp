@@ -3,6 +3,7 @@
 #include "cellalign/render.hpp"
 #include "cellalign/render_scenes.hpp"
 #include "cellalign/simulation.hpp"
+#include "cli_runner.hpp"
 
 #include <gtest/gtest.h>
 #include <opencv2/imgcodecs.hpp>
@@ -17,23 +18,6 @@ namespace fs = std::filesystem;
 using namespace cellalign;
 
 namespace {
-
-struct CliResult {
-  int exit_code = -1;
-  std::string out;
-};
-
-CliResult run_cli(const std::string& args) {
-  CliResult r;
-  FILE* p = popen((std::string(CELLALIGN_CLI) + " " + args + " 2>/dev/null").c_str(), "r");
-  if (!p) return r;
-  char buf[4096];
-  std::size_t n = 0;
-  while ((n = fread(buf, 1, sizeof buf, p)) > 0) r.out.append(buf, n);
-  const int status = pclose(p);
-  r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
-  return r;
-}
 
 // The ring target of point i as the camera of observation k truly sees it: the workpiece's
 // locating points lie on the plane y = const of the workpiece frame, its normal turned to face
@@ -94,7 +78,7 @@ TEST(CliImages, SolveDetectsImageOnlyObservations) {
   std::ofstream(dir / "session.json") << doc.dump(1);
   std::ofstream(dir / "truth.json") << simulation_truth_to_json(cell).dump(1);
 
-  const CliResult r = run_cli("solve " + (dir / "session.json").string() + " --json --truth " + (dir / "truth.json").string());
+  const cellalign::testing::CliRun r = cellalign::testing::run_cli("solve " + (dir / "session.json").string() + " --json --truth " + (dir / "truth.json").string());
   ASSERT_EQ(r.exit_code, 0);
   const nlohmann::json result = nlohmann::json::parse(r.out);
   const auto& obs = result["observations"];

@@ -1,0 +1,28 @@
+// Runs the cellalign tool from a test: stdout captured, stderr discarded (tests assert on
+// numbers and exit codes, never on messages).
+#pragma once
+
+#include <cstdio>
+#include <string>
+#include <sys/wait.h>
+
+namespace cellalign::testing {
+
+struct CliRun {
+  int exit_code = -1;
+  std::string out;
+};
+
+inline CliRun run_cli(const std::string& args) {
+  CliRun r;
+  FILE* p = popen((std::string(CELLALIGN_CLI) + " " + args + " 2>/dev/null").c_str(), "r");
+  if (!p) return r;
+  char buf[4096];
+  std::size_t n = 0;
+  while ((n = fread(buf, 1, sizeof buf, p)) > 0) r.out.append(buf, n);
+  const int status = pclose(p);
+  r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+  return r;
+}
+
+}  // namespace cellalign::testing
