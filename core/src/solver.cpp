@@ -848,9 +848,11 @@ SolveReport solve_valid(const SolveProblem& problem, const SolveOptions& options
     }
   }
 
+  std::vector<int> used_per_point(problem.points.size(), 0);
+  for (std::size_t k : used) ++used_per_point[prep[k].point];
   for (std::size_t i = 0; i < problem.points.size(); ++i) {
     PointResult pr = point_result(point_name(problem, i), problem.points[i], pose, cov);
-    for (std::size_t k : used) pr.observations_used += prep[k].point == i ? 1 : 0;
+    pr.observations_used = used_per_point[i];
     report.predicted_error_mm = std::max(report.predicted_error_mm, pr.three_sigma_mm);
     report.points.push_back(pr);
   }

@@ -225,3 +225,35 @@ TEST(Solver, PaperDataFileSolvesToTheReferenceFrame) {
     EXPECT_LT(r.rms_px, 0.002);
   }
 }
+
+TEST(Solver, SurvivesHostileInput) {
+  // Random and extreme problems: every one ends in a status (ok or a clear failure), never a crash
+  // or a non-finite answer reported as ok.
+  std::mt19937_64 rng(99);
+  std::uniform_real_distribution<double> u(-1.0, 1.0);
+  const double extremes[] = {0.0, 1e-300, -1e-300, 1e300, -1e300, 1e7, std::numeric_limits<double>::quiet_NaN(),
+                             std::numeric_limits<double>::infinity()};
+  const SolveProblem base = solve_problem_from_session(make_cell(2, 31).session);
+  int ok = 0;
+  for (int t = 0; t < 300; ++t) {
+    SolveProblem p = base;
+    const int kind = t % 6;
+    for (auto& o : p.observations) {
+      if (kind == 0) o.pixel = Eigen::Vector2d(3000 * u(rng), 3000 * u(rng));
+      if (kind == 1) o.pixel.x() = extremes[rng() % 8];
+      if (kind == 2) o.base_from_flange.translation().x() = extremes[rng() % 8];
+      if (kind == 3) o.weight = std::abs(extremes[rng() % 8]);
+      if (kind == 4) o.point = rng() % (p.points.size() + 2);
+    }
+    if (kind == 5) p.points[rng() % p.points.size()] = Eigen::Vector3d::Constant(extremes[rng() % 8]);
+    const SolveReport r = solve_workpiece_pose(p, {});
+    if (r.ok()) {
+      ++ok;
+      EXPECT_TRUE(r.base_from_workpiece.matrix().allFinite());
+      EXPECT_TRUE(r.covariance.allFinite());
+    } else {
+      EXPECT_FALSE(r.message.empty());
+    }
+  }
+  EXPECT_GT(ok, 0);  // some of the perturbed problems are still solvable
+}
