@@ -21,6 +21,7 @@
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
+#include <opencv2/core/hal/intrin.hpp>
 
 #include <Eigen/Dense>
 #include <algorithm>
@@ -146,7 +147,10 @@ std::optional<Conic> fit_ellipse_direct(const std::vector<Eigen::Vector2d>& pts)
   return k;
 }
 
-std::optional<Ellipse> ellipse_from_conic(const Conic& k) {
+std::optional<Ellipse> ellipse_from_conic(const Conic& k_in) {
+  // The fit's eigenvector has an arbitrary sign; with A + C < 0 the axes below would swap.
+  Conic k = k_in;
+  if (k.A + k.C < 0) k = {-k.A, -k.B, -k.C, -k.D, -k.E, -k.F};
   const double det = 4 * k.A * k.C - k.B * k.B;
   if (!(det > 0)) return std::nullopt;
   Ellipse e;
@@ -375,6 +379,78 @@ struct CoarseResult {
   DetectionStatus global_status = DetectionStatus::ok;
 };
 
+// Mean over f x f blocks, scaled to the 8-bit grey level, straight into floats: one pass over the
+// full frame with integer row sums (cheaper than an 8-bit resize followed by a float copy, and
+// free of OpenCV's thread dispatch, which costs more than it saves on one core).
+template <typename T>
+void area_reduce_rows(const cv::Mat& src, int f, double scale, cv::Mat& dst) {
+  const int W = dst.cols;
+  std::vector<std::uint32_t> acc(static_cast<std::size_t>(src.cols));
+  const float k = static_cast<float>(scale / (f * f));
+  for (int y = 0; y < dst.rows; ++y) {
+    std::fill(acc.begin(), acc.end(), 0u);
+    for (int r = 0; r < f; ++r) {
+      const T* row = src.ptr<T>(y * f + r);
+      std::uint32_t* a = acc.data();
+      for (int x = 0; x < src.cols; ++x) a[x] += row[x];
+    }
+    float* out = dst.ptr<float>(y);
+    const std::uint32_t* a = acc.data();
+    for (int x = 0; x < W; ++x) {
+      std::uint32_t sum = 0;
+      for (int c = 0; c < f; ++c) sum += a[x * f + c];
+      out[x] = k * static_cast<float>(sum);
+    }
+  }
+}
+
+// The usual case (8 bit, f = 4): column sums of four rows in 16 bit (vectorised by the
+// compiler), then the four sums of a block added at once as the lanes of a 64-bit word (one
+// multiply puts their sum, at most 4080 * 4, in the top lane).
+void area_reduce_8u_4(const cv::Mat& src, double scale, cv::Mat& dst) {
+  const int W = dst.cols, n = 4 * W;
+  std::vector<std::uint16_t> acc(static_cast<std::size_t>(n));
+  const float k = static_cast<float>(scale / 16.0);
+  for (int y = 0; y < dst.rows; ++y) {
+    const std::uint8_t* r0 = src.ptr<std::uint8_t>(4 * y);
+    const std::uint8_t* r1 = src.ptr<std::uint8_t>(4 * y + 1);
+    const std::uint8_t* r2 = src.ptr<std::uint8_t>(4 * y + 2);
+    const std::uint8_t* r3 = src.ptr<std::uint8_t>(4 * y + 3);
+    std::uint16_t* a = acc.data();
+    int x = 0;
+#if CV_SIMD128
+    // Explicit SIMD: at -O2 the compiler's cheap cost model leaves this loop scalar.
+    for (; x + 16 <= n; x += 16) {
+      cv::v_uint16x8 l0, h0, l1, h1, l2, h2, l3, h3;
+      cv::v_expand(cv::v_load(r0 + x), l0, h0);
+      cv::v_expand(cv::v_load(r1 + x), l1, h1);
+      cv::v_expand(cv::v_load(r2 + x), l2, h2);
+      cv::v_expand(cv::v_load(r3 + x), l3, h3);
+      cv::v_store(a + x, (l0 + l1) + (l2 + l3));
+      cv::v_store(a + x + 8, (h0 + h1) + (h2 + h3));
+    }
+#endif
+    for (; x < n; ++x) a[x] = static_cast<std::uint16_t>(r0[x] + r1[x] + r2[x] + r3[x]);
+    float* out = dst.ptr<float>(y);
+    for (int i = 0; i < W; ++i) {
+      std::uint64_t v;
+      std::memcpy(&v, a + 4 * i, 8);
+      out[i] = k * static_cast<float>((v * 0x0001000100010001ull) >> 48);
+    }
+  }
+}
+
+cv::Mat area_reduce(const cv::Mat& src, int f, double scale) {
+  cv::Mat dst(src.rows / f, src.cols / f, CV_32F);
+  if (src.depth() == CV_8U && f == 4)
+    area_reduce_8u_4(src, scale, dst);
+  else if (src.depth() == CV_8U)
+    area_reduce_rows<std::uint8_t>(src, f, scale, dst);
+  else
+    area_reduce_rows<std::uint16_t>(src, f, scale, dst);
+  return dst;
+}
+
 CoarseResult find_candidates(const cv::Mat& full, const Setup& s) {
   const DetectionOptions& opt = *s.opt;
   CoarseResult out;
@@ -400,14 +476,7 @@ CoarseResult find_candidates(const cv::Mat& full, const Setup& s) {
     return out;
   }
   const cv::Mat src = full(region);
-  cv::Mat reduced;
-  if (f > 1)
-    cv::resize(src, reduced, cv::Size(src.cols / f, src.rows / f), 0, 0, cv::INTER_AREA);
-  else
-    reduced = src;
-  cv::Mat small;
-  reduced.convertTo(small, CV_32F, s.sampler.scale);
-
+  cv::Mat small = area_reduce(src, f, s.sampler.scale);
   {
     cv::Mat sat;
     cv::compare(small, 254.0, sat, cv::CMP_GE);
@@ -432,20 +501,33 @@ CoarseResult find_candidates(const cv::Mat& full, const Setup& s) {
   // Local background: box mean over ~8 expected radii; second pass leaves out the pixels that
   // differ from the first estimate by more than the threshold (the targets themselves), so a
   // dark target does not pull the background down around itself and create a false bright halo.
-  const double rc = s.expected_radius_px / f;
-  int k = static_cast<int>(8 * rc) | 1;
-  k = std::min(k, (std::min(small.cols, small.rows) - 1) | 1);
-  k = std::max(k, 3);
+  // The background is smooth on the scale of the box, so it is estimated on a further reduced
+  // image and interpolated back (most of the cost of the coarse stage otherwise).
   const double thr = 0.5 * opt.min_contrast_grey;
-  cv::Mat bg1, diff1, keep, num, den, bg;
-  cv::blur(small, bg1, cv::Size(k, k), cv::Point(-1, -1), cv::BORDER_REFLECT);
-  cv::absdiff(small, bg1, diff1);
+  const int g = std::clamp(static_cast<int>(s.expected_radius_px / f / 6.0), 1, 4);
+  cv::Mat tiny;
+  if (g > 1 && small.cols >= 8 * g && small.rows >= 8 * g)
+    cv::resize(small, tiny, cv::Size(small.cols / g, small.rows / g), 0, 0, cv::INTER_AREA);
+  else
+    tiny = small;
+  const double gs = static_cast<double>(small.cols) / tiny.cols;
+  const double rc = s.expected_radius_px / f;
+  int k = static_cast<int>(8 * rc / gs) | 1;
+  k = std::min(k, (std::min(tiny.cols, tiny.rows) - 1) | 1);
+  k = std::max(k, 3);
+  cv::Mat bg1, diff1, keep, num, den, bg_tiny, bg;
+  cv::blur(tiny, bg1, cv::Size(k, k), cv::Point(-1, -1), cv::BORDER_REFLECT);
+  cv::absdiff(tiny, bg1, diff1);
   cv::compare(diff1, thr, keep, cv::CMP_LT);
   keep.convertTo(keep, CV_32F, 1.0 / 255.0);
-  cv::blur(small.mul(keep), num, cv::Size(k, k), cv::Point(-1, -1), cv::BORDER_REFLECT);
+  cv::blur(tiny.mul(keep), num, cv::Size(k, k), cv::Point(-1, -1), cv::BORDER_REFLECT);
   cv::blur(keep, den, cv::Size(k, k), cv::Point(-1, -1), cv::BORDER_REFLECT);
   cv::max(den, 0.05, den);
-  cv::divide(num, den, bg);
+  cv::divide(num, den, bg_tiny);
+  if (tiny.size() != small.size())
+    cv::resize(bg_tiny, bg, small.size(), 0, 0, cv::INTER_LINEAR);
+  else
+    bg = bg_tiny;
   cv::Mat diff = small - bg;
 
   const int polarity_choice = opt.target.polarity == TargetModel::Polarity::dark_on_light   ? 1

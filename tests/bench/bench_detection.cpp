@@ -114,6 +114,8 @@ double now_ms() {
 int main(int argc, char** argv) {
   const int per_bin = argc > 1 ? std::max(1, std::atoi(argv[1])) : 8;
   const int distractor_frames = argc > 2 ? std::max(0, std::atoi(argv[2])) : 100;
+  // Timing repeats per frame (the fastest of them counts: the others include cache warm-up).
+  const int repeats = argc > 3 ? std::max(1, std::atoi(argv[3])) : 1;
   std::mt19937_64 rng(42);
   std::uniform_real_distribution<double> U(0, 1);
   std::vector<double> times;
@@ -136,9 +138,14 @@ int main(int argc, char** argv) {
         o.camera = scene.camera;
         o.target = scene.target;
         if (kind == 1) o.plane_normal_camera = plane_normal_in_camera(scene);
-        const double t0 = now_ms();
-        const DetectionReport r = detect_target(f.image.view(), o);
-        times.push_back(now_ms() - t0);
+        DetectionReport r;
+        double best = 1e30;
+        for (int k = 0; k < repeats; ++k) {
+          const double t0 = now_ms();
+          r = detect_target(f.image.view(), o);
+          best = std::min(best, now_ms() - t0);
+        }
+        times.push_back(best);
         if (r.ok()) ours.add((r.targets[0].centre_px - f.true_centre_px).norm()); else ++ours.missed;
         o.plane_normal_camera.reset();
         if (kind == 0) o.target.edge_radii_mm = {o.target.edge_radii_mm[0]};  // one edge: no ring correction
