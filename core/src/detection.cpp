@@ -55,7 +55,10 @@ constexpr double kCos35 = 0.8191520442889918;
 // Scale of the formal centre sigma (2 rms^2 / N per axis) to the true RMS error, calibrated on
 // rendered frames (texture and blur make neighbouring edge points correlated, so the formal value
 // is optimistic), plus a floor for the residual systematic error of the edge model.
-constexpr double kSigmaScale = 2.0;
+// Rings' edges come from step fits on the whole transition, nearly independent from profile to
+// profile, so their formal value holds; holes keep the wall's systematic pull.
+constexpr double kSigmaScaleRing = 1.0;
+constexpr double kSigmaScaleHole = 2.0;
 constexpr double kSigmaFloorPx = 0.004;
 
 std::string fmt(double v, int digits = 3) {
@@ -268,11 +271,52 @@ struct EdgeHit {
   double step_width = -1;  // sigma from the step: contrast / (peak gradient sqrt(2 pi))
 };
 
+// Least-squares fit of a blurred step a + b Phi((x - t) / w) to the profile samples within about
+// 2.5 widths of the first estimate (Gauss-Newton, a few steps from a close start). Under white
+// noise this is the maximum-likelihood edge position and uses every sample of the transition,
+// where the three-point peak fit uses three noisy differences. Empty when it does not settle.
+std::optional<double> fit_step(const std::vector<double>& I, double t_init, double w_init, int sign) {
+  const int m = static_cast<int>(I.size());
+  const int half = std::clamp(static_cast<int>(std::lround(2.5 * w_init)), 3, 10);
+  const int j0 = std::max(0, static_cast<int>(std::lround(t_init)) - half);
+  const int j1 = std::min(m - 1, static_cast<int>(std::lround(t_init)) + half);
+  if (j1 - j0 < 6) return std::nullopt;
+  const double lo = sign > 0 ? I[static_cast<std::size_t>(j0)] : I[static_cast<std::size_t>(j1)];
+  const double hi = sign > 0 ? I[static_cast<std::size_t>(j1)] : I[static_cast<std::size_t>(j0)];
+  // Parameters: a, b, t, w; b carries the sign of the step.
+  double a = sign > 0 ? lo : hi, b = sign * (hi - lo), t = t_init, w = std::max(0.6, w_init);
+  if (!(sign * b > 0)) return std::nullopt;
+  constexpr double kInvSqrt2 = 0.70710678118654752, kInvSqrt2Pi = 0.3989422804014327;
+  for (int it = 0; it < 4; ++it) {
+    Eigen::Matrix4d N = Eigen::Matrix4d::Zero();
+    Eigen::Vector4d r = Eigen::Vector4d::Zero();
+    for (int j = j0; j <= j1; ++j) {
+      const double z = (j - t) / w;
+      const double Phi = 0.5 * (1 + std::erf(z * kInvSqrt2));
+      const double phi = kInvSqrt2Pi * std::exp(-0.5 * z * z);
+      const Eigen::Vector4d J(1.0, Phi, -b * phi / w, -b * phi * z / w);
+      const double res = I[static_cast<std::size_t>(j)] - (a + b * Phi);
+      N += J * J.transpose();
+      r += J * res;
+    }
+    N.diagonal() *= 1.0 + 1e-6;
+    const Eigen::Vector4d d = N.ldlt().solve(r);
+    if (!d.allFinite()) return std::nullopt;
+    a += d(0);
+    b += d(1);
+    t += std::clamp(d(2), -1.0, 1.0);
+    w = std::clamp(w + d(3), 0.4, 3.0 * w_init + 1.0);
+    if (std::abs(d(2)) < 1e-3) break;
+  }
+  if (!(sign * b > 0) || !(std::abs(t - t_init) < 1.5)) return std::nullopt;
+  return t;
+}
+
 // Gradient peak of the expected sign on a profile sampled at 1 px: central differences, then a
 // 3-point Gaussian fit (exact for a Gaussian-blurred step's derivative; parabola when a sample is
 // not positive). outermost: the last local maximum reaching half the strongest (holes: the
 // surface edge lies outside the bore wall's edge).
-std::optional<EdgeHit> locate_edge(const std::vector<double>& I, double t0, int sign, bool outermost) {
+std::optional<EdgeHit> locate_edge(const std::vector<double>& I, double t0, int sign, bool outermost, bool step_fit = false) {
   const int m = static_cast<int>(I.size());
   if (m < 7) return std::nullopt;
   std::vector<double> g(I.size(), 0.0);
@@ -311,6 +355,13 @@ std::optional<EdgeHit> locate_edge(const std::vector<double>& I, double t0, int 
   }
   if (!(std::abs(delta) <= 0.5)) delta = std::clamp(delta, -0.5, 0.5);
   hit.t = t0 + jmax + delta;
+  if (step_fit) {
+    // Sigma of the step itself: the gradient peak's width less the central difference's base.
+    const double w0 = hit.width > 0 ? std::sqrt(std::max(0.36, hit.width * hit.width - 0.33)) : 1.5;
+    const auto t = fit_step(I, jmax + delta, w0, sign);
+    if (!t) return std::nullopt;
+    hit.t = t0 + *t;
+  }
   return hit;
 }
 
@@ -720,7 +771,7 @@ std::vector<Eigen::Vector2d> normal_pass(const Setup& s, const Ellipse& e, int s
       ok = s.sampler.sample(q.x(), q.y(), prof[static_cast<std::size_t>(j)]);
     }
     if (!ok) continue;
-    const auto hit = locate_edge(prof, t0, sign, !s.ring);
+    const auto hit = locate_edge(prof, t0, sign, !s.ring, s.ring);
     if (!hit) continue;
     pts.push_back(p + hit->t * nrm);
     const double wd = s.ring ? hit->step_width : hit->width;
@@ -864,7 +915,7 @@ Fine refine(const Setup& s, const Candidate& c) {
   for (std::size_t e : used) d.edges.push_back(fits[e]->fit.ellipse);
   for (std::size_t e : used)
     for (const auto& p : fits[e]->fit.inliers) d.edge_points_px.push_back(s.lens.distort(p));
-  d.sigma_px = std::hypot(kSigmaScale * std::sqrt(var), kSigmaFloorPx);
+  d.sigma_px = std::hypot((s.ring ? kSigmaScaleRing : kSigmaScaleHole) * std::sqrt(var), kSigmaFloorPx);
   // Quality: fraction of the profiles that gave an inlier edge, residual relative to 0.3 px,
   // and the edge strength relative to the minimum contrast's.
   const double found = static_cast<double>(outer.fit.inliers.size()) / static_cast<double>(std::max<std::size_t>(outer.rays, 1));

@@ -206,10 +206,10 @@ TEST(Detection, RingAccuracyOverTiltBlurNoise) {
   }
   std::printf("RING: RMS %.4f px, max %.4f px over %d frames; per-axis RMS / mean sigma = %.2f\n", st.rms(), st.max, st.n,
               st.rms_axis() / st.mean_sigma());
-  // Achieved: 0.029 px RMS, 0.11 px max (the targets: 0.02 / 0.06; the worst frames are
-  // those with noise 4-5 grey and blur ~2 px together).
-  EXPECT_LE(st.rms(), 0.035);
-  EXPECT_LE(st.max, 0.13);
+  // Achieved: 0.0069 px RMS, 0.021 px max (targets 0.02 / 0.06), with the step fit along the
+  // normals; the worst frames have noise 4-5 grey and blur ~2 px together.
+  EXPECT_LE(st.rms(), 0.009);
+  EXPECT_LE(st.max, 0.03);
   EXPECT_GT(st.rms_axis() / st.mean_sigma(), 0.5);
   EXPECT_LT(st.rms_axis() / st.mean_sigma(), 2.0);
 }
