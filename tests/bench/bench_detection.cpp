@@ -1,15 +1,18 @@
-// Detector bench: centre error (RMS / max per tilt bin) of our detector against a blob baseline
-// (global Otsu threshold + connected component + area centroid, what cv::SimpleBlobDetector
-// reports) on the same rendered frames, false detections on frames with distractors only, and
-// the median time per full frame.
+// Detector bench: centre error (RMS / max per tilt bin) of our detector against OpenCV baselines
+// (adaptive threshold + contour + cv::fitEllipse; cv::SimpleBlobDetector) on the same rendered
+// frames, false detections on frames with distractors only, and the median time per full frame.
 //
-// Usage: bench_detection [frames_per_bin=8] [distractor_frames=100]
+// Usage: bench_detection [frames_per_bin=8] [distractor_frames=100] [timing_repeats=1]
 #include "cellalign/detection.hpp"
 #include "cellalign/render.hpp"
 #include "cellalign/render_scenes.hpp"
 
-#include <optional>
+#include <opencv2/core.hpp>
+#include <opencv2/features2d.hpp>
+#include <opencv2/imgproc.hpp>
+
 #include <algorithm>
+#include <optional>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -40,66 +43,69 @@ struct Acc {
   }
 };
 
-// Baseline in the manner of cv::SimpleBlobDetector / threshold + moments: a global Otsu
-// threshold, 4-connected components of the dark class, the component of the expected area
-// (within the size tolerance, allowing 35 degrees of tilt) and its area centroid. Written here
-// because the bench targets get no OpenCV include path (tests/CMakeLists.txt is not ours).
-std::optional<Eigen::Vector2d> baseline_blob(const GreyImage& img, double expected_r) {
-  const int w = img.width, h = img.height;
-  std::vector<double> g(static_cast<std::size_t>(w) * static_cast<std::size_t>(h));
-  for (std::size_t i = 0; i < g.size(); ++i)
-    g[i] = img.bytes_per_pixel == 1 ? img.pixels[i] : (img.pixels[2 * i] | (img.pixels[2 * i + 1] << 8)) / 257.0;
-  std::vector<double> hist(256, 0.0);
-  for (double v : g) hist[static_cast<std::size_t>(std::clamp(v, 0.0, 255.0))] += 1;
-  double total = static_cast<double>(g.size()), sum = 0;
-  for (int i = 0; i < 256; ++i) sum += i * hist[static_cast<std::size_t>(i)];
-  double wb = 0, sb = 0, best_var = -1;
-  int thr = 128;
-  for (int t = 0; t < 256; ++t) {
-    wb += hist[static_cast<std::size_t>(t)];
-    sb += t * hist[static_cast<std::size_t>(t)];
-    if (wb <= 0 || wb >= total) continue;
-    const double mb = sb / wb, mf = (sum - sb) / (total - wb);
-    const double var = wb * (total - wb) * (mb - mf) * (mb - mf);
-    if (var > best_var) {
-      best_var = var;
-      thr = t;
-    }
-  }
-  std::vector<int> label(g.size(), 0);
-  std::vector<std::size_t> stack;
+cv::Mat mat_of(const GreyImage& img) {
+  // The bench renders Mono8; OpenCV's Mat wants a non-const pointer but nothing writes to it.
+  return cv::Mat(img.height, img.width, CV_8UC1, const_cast<std::uint8_t*>(img.pixels.data()),
+                 static_cast<std::size_t>(img.width));
+}
+
+// Baseline 1, the textbook pipeline: local (adaptive mean) threshold, outer contours, the contour
+// whose area matches the expected outer disc (size tolerance, up to 35 degrees of tilt), and the
+// centre of cv::fitEllipse on it. No perspective correction.
+std::optional<Eigen::Vector2d> baseline_contour(const GreyImage& img, double expected_r) {
+  const cv::Mat m = mat_of(img);
+  cv::Mat bin;
+  const int block = (static_cast<int>(4 * expected_r) | 1);
+  cv::adaptiveThreshold(m, bin, 255, cv::ADAPTIVE_THRESH_MEAN_C, cv::THRESH_BINARY_INV, block, 15);
+  std::vector<std::vector<cv::Point>> contours;
+  cv::findContours(bin, contours, cv::RETR_EXTERNAL, cv::CHAIN_APPROX_NONE);
   const double amin = 3.14159265 * expected_r * expected_r * 0.65 * 0.65 * 0.8, amax = 3.14159265 * expected_r * expected_r * 1.35 * 1.35;
   std::optional<Eigen::Vector2d> best;
   double best_score = 1e9;
-  int next = 0;
-  for (std::size_t s0 = 0; s0 < g.size(); ++s0) {
-    if (label[s0] || g[s0] > thr) continue;
-    label[s0] = ++next;
-    stack.assign(1, s0);
-    double n = 0, sx = 0, sy = 0;
-    bool border = false;
-    while (!stack.empty()) {
-      const std::size_t p = stack.back();
-      stack.pop_back();
-      const int x = static_cast<int>(p % static_cast<std::size_t>(w)), y = static_cast<int>(p / static_cast<std::size_t>(w));
-      n += 1;
-      sx += x;
-      sy += y;
-      if (x == 0 || y == 0 || x == w - 1 || y == h - 1) {
-        border = true;
-        continue;
-      }
-      for (std::size_t q : {p - 1, p + 1, p - static_cast<std::size_t>(w), p + static_cast<std::size_t>(w)})
-        if (!label[q] && g[q] <= thr) {
-          label[q] = next;
-          stack.push_back(q);
-        }
-    }
-    if (border || n < amin || n > amax) continue;
-    const double score = std::abs(std::sqrt(n / 3.14159265) / expected_r - 1);
+  for (const auto& c : contours) {
+    if (c.size() < 20) continue;
+    const double area = cv::contourArea(c);
+    if (area < amin || area > amax) continue;
+    const cv::Rect br = cv::boundingRect(c);
+    if (br.x <= 0 || br.y <= 0 || br.x + br.width >= m.cols || br.y + br.height >= m.rows) continue;
+    const cv::RotatedRect e = cv::fitEllipse(c);
+    const double w = static_cast<double>(e.size.width), h = static_cast<double>(e.size.height);
+    const double a = 0.5 * std::max(w, h), b = 0.5 * std::min(w, h);
+    if (!(b > 0) || b / a < 0.75 || area / (3.14159265 * a * b) < 0.85) continue;  // not an ellipse
+    const double score = std::abs(a / expected_r - 1);
     if (score < best_score) {
       best_score = score;
-      best = Eigen::Vector2d(sx / n, sy / n);
+      best = Eigen::Vector2d(static_cast<double>(e.center.x), static_cast<double>(e.center.y));
+    }
+  }
+  return best;
+}
+
+// Baseline 2: cv::SimpleBlobDetector (multi-threshold dark blobs, centres of the components
+// stable over the thresholds) with the area limits raised to the target's size; the blob whose
+// size matches best.
+std::optional<Eigen::Vector2d> baseline_blob(const GreyImage& img, double expected_r) {
+  cv::SimpleBlobDetector::Params p;
+  p.blobColor = 0;
+  p.filterByArea = true;
+  p.minArea = static_cast<float>(3.14159265 * expected_r * expected_r * 0.65 * 0.65 * 0.8);
+  p.maxArea = static_cast<float>(3.14159265 * expected_r * expected_r * 1.35 * 1.35);
+  p.filterByCircularity = false;
+  p.filterByConvexity = true;
+  p.minConvexity = 0.9F;
+  p.filterByInertia = true;
+  p.minInertiaRatio = 0.6F;  // cos^2 of ~40 degrees of tilt
+  p.minDistBetweenBlobs = static_cast<float>(expected_r);
+  const cv::Ptr<cv::SimpleBlobDetector> det = cv::SimpleBlobDetector::create(p);
+  std::vector<cv::KeyPoint> kps;
+  det->detect(mat_of(img), kps);
+  std::optional<Eigen::Vector2d> best;
+  double best_score = 1e9;
+  for (const cv::KeyPoint& k : kps) {
+    const double score = std::abs(0.5 * static_cast<double>(k.size) / expected_r - 1);
+    if (score < best_score) {
+      best_score = score;
+      best = Eigen::Vector2d(static_cast<double>(k.pt.x), static_cast<double>(k.pt.y));
     }
   }
   return best;
@@ -121,10 +127,11 @@ int main(int argc, char** argv) {
   std::vector<double> times;
   std::printf("Centre error in px (RMS, max, misses) on rendered frames, %d per bin, blur 0.5..2 px, noise 0..5 grey\n",
               per_bin);
-  std::printf("%-5s %-8s | %-23s | %-23s | %-23s\n", "kind", "tilt", "ours", "ours, no correction", "Otsu blob centroid");
+  std::printf("%-5s %-8s | %-23s | %-23s | %-23s | %-23s\n", "kind", "tilt", "ours", "ours, no correction",
+              "contour + fitEllipse", "SimpleBlobDetector");
   for (int kind = 0; kind < 2; ++kind) {
     for (int bin = 0; bin < 3; ++bin) {
-      Acc ours, raw, base;
+      Acc ours, raw, cont, base;
       for (int i = 0; i < per_bin; ++i) {
         const double tilt = 10.0 * bin + 10.0 * U(rng);
         const Eigen::Vector2d c(250 + U(rng) * 1950, 250 + U(rng) * 1550);
@@ -151,17 +158,20 @@ int main(int argc, char** argv) {
         if (kind == 0) o.target.edge_radii_mm = {o.target.edge_radii_mm[0]};  // one edge: no ring correction
         const DetectionReport r0 = detect_target(f.image.view(), o);
         if (r0.ok()) raw.add((r0.targets[0].centre_px - f.true_centre_px).norm()); else ++raw.missed;
-        const auto b = baseline_blob(f.image, scene.camera.fx * scene.target.edge_radii_mm[0] / 220.0);
+        const double er = scene.camera.fx * scene.target.edge_radii_mm[0] / 220.0;
+        const auto ce = baseline_contour(f.image, er);
+        if (ce) cont.add((*ce - f.true_centre_px).norm()); else ++cont.missed;
+        const auto b = baseline_blob(f.image, er);
         if (b) base.add((*b - f.true_centre_px).norm()); else ++base.missed;
       }
       char tilt_s[16];
       std::snprintf(tilt_s, sizeof tilt_s, "%d-%d", 10 * bin, 10 * bin + 10);
-      std::printf("%-5s %-8s | %s | %s | %s\n", kind == 0 ? "ring" : "hole", tilt_s, ours.str().c_str(), raw.str().c_str(),
-                  base.str().c_str());
+      std::printf("%-5s %-8s | %s | %s | %s | %s\n", kind == 0 ? "ring" : "hole", tilt_s, ours.str().c_str(), raw.str().c_str(),
+                  cont.str().c_str(), base.str().c_str());
     }
   }
   // False detections: no target, distractors (scratches, rivet discs, holes of the wrong size).
-  int false_ours = 0, false_base = 0;
+  int false_ours = 0, false_cont = 0, false_base = 0;
   for (int i = 0; i < distractor_frames; ++i) {
     RenderScene scene = paper_hole_scene(220, 15 * U(rng), 360 * U(rng), Eigen::Vector2d(1200, 1000),
                                          static_cast<std::uint64_t>(5000 + i));
@@ -188,10 +198,11 @@ int main(int argc, char** argv) {
     o.camera = scene.camera;
     o.target = scene.target;
     if (detect_target(f.image.view(), o).ok()) ++false_ours;
+    if (baseline_contour(f.image, scene.camera.fx * 2.5 / 220.0)) ++false_cont;
     if (baseline_blob(f.image, scene.camera.fx * 2.5 / 220.0)) ++false_base;
   }
-  std::printf("False detections on %d frames with distractors only: ours %d, Otsu blob centroid %d\n", distractor_frames,
-              false_ours, false_base);
+  std::printf("False detections on %d frames with distractors only: ours %d, contour + fitEllipse %d, SimpleBlobDetector %d\n",
+              distractor_frames, false_ours, false_cont, false_base);
   std::sort(times.begin(), times.end());
   if (!times.empty())
     std::printf("Time per full 2448x2050 frame (ours, one core): median %.2f ms, max %.2f ms (target <= 6 ms)\n",
