@@ -202,6 +202,41 @@ CellGeometry parse_cell_geometry(const nlohmann::json& doc) {
   return g;
 }
 
+RenderScene render_scene_for_observation(const SimulatedCell& cell, std::size_t k, const TargetModel& target) {
+  const Session& s = cell.session;
+  if (k >= s.observations.size()) throw std::out_of_range("render_scene_for_observation: no observation " + std::to_string(k));
+  // The true point of this observation (a swapped label does not move the physical target).
+  std::size_t point = s.observations[k].point;
+  const Eigen::Vector2d truth = cell.true_pixel[k];
+  const Transform camera_from_base = s.camera_from_flange * cell.true_base_from_flange[k].inverse();
+  for (std::size_t i = 0; i < s.points.size(); ++i) {
+    const auto px = project(s.camera, camera_from_base * (cell.base_from_workpiece * s.points[i].xyz));
+    if (px && (*px - truth).norm() < 1e-6) point = i;
+  }
+  const Eigen::Vector3d x = cell.base_from_workpiece * s.points[point].xyz;
+  // The target faces the camera of the point's first (nominal) image, as an operator aims the
+  // camera square at a target, tilted by a fixed 8 degrees per point (a real surface is never
+  // exactly square to the tool): with the 3 to 6 degree variation of further images, every view
+  // is within about 15 degrees of the target normal. The first image of point i is observation i.
+  const Transform nominal_camera_from_base = s.camera_from_flange * cell.true_base_from_flange[point].inverse();
+  const Eigen::Vector3d axis_base = nominal_camera_from_base.linear().transpose() * Eigen::Vector3d::UnitZ();
+  Eigen::Vector3d n = -axis_base;
+  const Eigen::Vector3d tilt_axis =
+      Eigen::AngleAxisd(static_cast<double>(point), n).toRotationMatrix() * n.unitOrthogonal();
+  n = Eigen::AngleAxisd(deg_to_rad(8.0), tilt_axis).toRotationMatrix() * n;
+  if (n.dot(camera_from_base.inverse().translation() - x) < 0) n = -n;
+  Eigen::Matrix3d r;
+  r.col(2) = n;
+  r.col(0) = n.unitOrthogonal();
+  r.col(1) = n.cross(r.col(0));
+  RenderScene scene;
+  scene.camera = s.camera;
+  scene.camera_from_target = camera_from_base * make_transform(r, x);
+  scene.target = target;
+  scene.seed = 1000 + k;
+  return scene;
+}
+
 nlohmann::json simulation_truth_to_json(const SimulatedCell& cell) {
   nlohmann::json j;
   j["format"] = "cellalign.simulation-truth/1";

@@ -3,6 +3,7 @@
 
 #include "cellalign/simulation.hpp"
 
+#include <cstdio>
 #include <filesystem>
 #include <iostream>
 
@@ -17,6 +18,9 @@ struct SimulateArgs {
   std::vector<std::string> outliers;
   std::uint64_t seed = 1;
   double pose_variation_deg = 6.0;
+  bool render = false;
+  double blur_px = 1.0;
+  double grey_noise = 2.0;
 };
 
 OutlierSpec parse_outlier(const std::string& text) {
@@ -66,6 +70,31 @@ int run_simulate(const SimulateArgs& a) {
     const std::filesystem::path dir(a.out);
     write_file_atomic(dir / "session.json", session.dump(2) + "\n");
     write_file_atomic(dir / "truth.json", simulation_truth_to_json(cell).dump(2) + "\n");
+    if (a.render) {
+      // Frames at the true poses, and a second session that gives only the images, so a solve
+      // of it runs the detector first.
+      TargetModel ring;
+      ring.kind = TargetModel::Kind::ring;
+      ring.edge_radii_mm = {3.0, 2.0, 1.0};
+      Session images = cell.session;
+      for (std::size_t k = 0; k < images.observations.size(); ++k) {
+        RenderScene scene = render_scene_for_observation(cell, k, ring);
+        scene.blur_sigma_px = a.blur_px;
+        scene.noise_grey = a.grey_noise;
+        const RenderedFrame frame = render_frame(scene);
+        char name[32];
+        std::snprintf(name, sizeof name, "frame_%03zu.png", k);
+        write_grey_png(dir / name, frame.image);
+        images.observations[k].image = name;
+        images.observations[k].pixel.reset();
+        if (k + 1 == images.observations.size() || (k + 1) % 6 == 0)
+          std::cerr << "rendered " << (k + 1) << " of " << images.observations.size() << " frames\r" << std::flush;
+      }
+      std::cerr << "\n";
+      nlohmann::json doc = session_to_json(images);
+      doc["target"] = {{"kind", "ring"}, {"edge_radii_mm", ring.edge_radii_mm}};
+      write_file_atomic(dir / "session_images.json", doc.dump(2) + "\n");
+    }
     std::cout << "simulated " << cell.session.observations.size() << " observations of "
               << cell.session.points.size() << " points: " << (dir / "session.json").string() << ", "
               << (dir / "truth.json").string() << "\n";
@@ -94,6 +123,11 @@ void add_simulate_command(CLI::App& app, int& exit_code) {
   cmd->add_option("--seed", args->seed, "random seed")->capture_default_str();
   cmd->add_option("--pose-variation", args->pose_variation_deg, "tilt of extra images from the nominal pose, deg")
       ->capture_default_str();
+  cmd->add_flag("--render", args->render,
+                "also render every frame (frame_NNN.png, ring target) and write session_images.json, which gives only "
+                "the images");
+  cmd->add_option("--blur", args->blur_px, "with --render: defocus blur sigma, px")->capture_default_str();
+  cmd->add_option("--grey-noise", args->grey_noise, "with --render: sensor noise sigma, grey levels")->capture_default_str();
   cmd->footer(
       "Example:\n  cellalign simulate --out /tmp/cell --images-per-point 4 --outlier swap --seed 7\n"
       "  cellalign solve /tmp/cell/session.json --truth /tmp/cell/truth.json");

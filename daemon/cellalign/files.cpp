@@ -93,4 +93,16 @@ GreyImage read_grey_image(const std::filesystem::path& path) {
   return out;
 }
 
+void write_grey_png(const std::filesystem::path& path, const GreyImage& image) {
+  const int type = image.bytes_per_pixel == 2 ? CV_16U : CV_8U;
+  const cv::Mat mat(image.height, image.width, type, const_cast<std::uint8_t*>(image.pixels.data()));
+  std::vector<std::uint8_t> png;
+  try {
+    if (!cv::imencode(".png", mat, png)) throw std::runtime_error("encoder refused");
+  } catch (const std::exception& e) {
+    throw std::runtime_error(path.string() + ": cannot encode PNG: " + e.what());
+  }
+  write_file_atomic(path, std::string(png.begin(), png.end()));
+}
+
 }  // namespace cellalign::cli

@@ -20,6 +20,9 @@ void write_file_atomic(const std::filesystem::path& path, const std::string& con
 // naming the file when it cannot be read or is not an image.
 GreyImage read_grey_image(const std::filesystem::path& path);
 
+// Writes an 8- or 16-bit grey PNG atomically. Throws std::runtime_error naming the file.
+void write_grey_png(const std::filesystem::path& path, const GreyImage& image);
+
 // Exit codes shared by every subcommand.
 inline constexpr int kExitOk = 0;
 inline constexpr int kExitSolveFailed = 1;  // the input was fine, no trustworthy solution

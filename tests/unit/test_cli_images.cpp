@@ -17,27 +17,6 @@
 namespace fs = std::filesystem;
 using namespace cellalign;
 
-namespace {
-
-// The ring target of point i as the camera of observation k truly sees it: the workpiece's
-// locating points lie on the plane y = const of the workpiece frame, its normal turned to face
-// the camera.
-Transform camera_from_target(const SimulatedCell& cell, std::size_t k) {
-  const Observation& o = cell.session.observations[k];
-  const Transform camera_from_base = cell.session.camera_from_flange * cell.true_base_from_flange[k].inverse();
-  const Eigen::Vector3d x = cell.base_from_workpiece * cell.session.points[o.point].xyz;
-  Eigen::Vector3d n = cell.base_from_workpiece.linear() * Eigen::Vector3d::UnitY();
-  const Eigen::Vector3d camera_centre = camera_from_base.inverse().translation();
-  if (n.dot(camera_centre - x) < 0) n = -n;
-  Eigen::Matrix3d r;
-  r.col(2) = n;
-  r.col(0) = n.unitOrthogonal();
-  r.col(1) = n.cross(r.col(0));
-  return camera_from_base * make_transform(r, x);
-}
-
-}  // namespace
-
 TEST(CliImages, SolveDetectsImageOnlyObservations) {
   const fs::path dir = fs::temp_directory_path() / ("cellalign_test_images_" + std::to_string(getpid()));
   fs::remove_all(dir);
@@ -47,11 +26,10 @@ TEST(CliImages, SolveDetectsImageOnlyObservations) {
   SimulatedCell cell = simulate_cell(paper_cell_geometry(), so);
   double worst_detection_px = 0.0;
   for (std::size_t k = 0; k < cell.session.observations.size(); ++k) {
-    RenderScene scene;
-    scene.camera = cell.session.camera;
-    scene.camera_from_target = camera_from_target(cell, k);
-    scene.target.kind = TargetModel::Kind::ring;
-    scene.target.edge_radii_mm = {3.0, 2.0, 1.0};
+    TargetModel ring;
+    ring.kind = TargetModel::Kind::ring;
+    ring.edge_radii_mm = {3.0, 2.0, 1.0};
+    RenderScene scene = render_scene_for_observation(cell, k, ring);
     scene.blur_sigma_px = 1.0;
     scene.noise_grey = 2.0;
     scene.seed = 100 + k;

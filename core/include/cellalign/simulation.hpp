@@ -9,6 +9,7 @@
 
 #include "cellalign/camera_model.hpp"
 #include "cellalign/geometry.hpp"
+#include "cellalign/render.hpp"
 #include "cellalign/session.hpp"
 
 #include <cstdint>
@@ -68,6 +69,11 @@ SimulatedCell simulate_cell(const CellGeometry& geometry, const SimulationOption
 // plus "base_from_workpiece" (4x4) and "nominal_flange_poses" ([{x,y,z,a,b,c}] per point) and
 // optional "working_distance_mm". Throws FormatError.
 CellGeometry parse_cell_geometry(const nlohmann::json& document);
+
+// The scene the camera of observation k truly sees (true flange pose): the target of its
+// locating point, facing the camera of the point's first image with a fixed 8 degree tilt. Render
+// it with render_frame; its true centre is cell.true_pixel[k]. Throws std::out_of_range for a bad k.
+RenderScene render_scene_for_observation(const SimulatedCell& cell, std::size_t k, const TargetModel& target);
 
 // Ground truth as JSON (written beside the simulated session). Throws only std::bad_alloc.
 nlohmann::json simulation_truth_to_json(const SimulatedCell& cell);
