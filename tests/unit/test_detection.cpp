@@ -21,14 +21,10 @@
 namespace cellalign {
 namespace {
 
+// The paper's camera without its distortion (synthetic frames drawn straight in pixels).
 CameraModel test_camera() {
-  CameraModel c;
-  c.width = 2448;
-  c.height = 2050;
-  c.fx = 7060.384;
-  c.fy = 7058.370;
-  c.cx = 1203.062;
-  c.cy = 1071.345;
+  CameraModel c = paper_scene_camera();
+  c.k1 = c.k2 = c.p1 = c.p2 = c.k3 = 0.0;
   return c;
 }
 
