@@ -63,7 +63,7 @@ std::vector<Eigen::Vector3d> board_points(const BoardModel& b) {
 namespace {
 
 cv::Mat grey8_from_view(const ImageView& image) {
-  const cv::Mat raw(image.height, image.width, image.bytes_per_pixel == 2 ? CV_16UC1 : CV_8UC1,
+  cv::Mat raw(image.height, image.width, image.bytes_per_pixel == 2 ? CV_16UC1 : CV_8UC1,
                     const_cast<std::uint8_t*>(image.data), image.stride);
   if (image.bytes_per_pixel == 1) return raw;
   double mx = 0;
@@ -84,7 +84,7 @@ BoardDetection detect_board(const ImageView& image, const BoardModel& board) noe
     }
     if (image.data == nullptr || image.width < 16 || image.height < 16 ||
         (image.bytes_per_pixel != 1 && image.bytes_per_pixel != 2) ||
-        image.stride < static_cast<std::size_t>(image.width * image.bytes_per_pixel)) {
+        image.stride < static_cast<std::size_t>(image.width) * static_cast<std::size_t>(image.bytes_per_pixel)) {
       d.reason = "not a usable grey image";
       return d;
     }
@@ -98,9 +98,12 @@ BoardDetection detect_board(const ImageView& image, const BoardModel& board) noe
         // Refinement window from the corner spacing: large enough to see the saddle, small enough
         // not to reach the neighbouring corners.
         double spacing = 1e9;
+        const auto at = [&](int r, int c) {
+          return static_cast<std::size_t>(r) * static_cast<std::size_t>(board.cols) + static_cast<std::size_t>(c);
+        };
         for (int r = 0; r < board.rows; ++r)
           for (int c = 0; c + 1 < board.cols; ++c) {
-            const cv::Point2f dd = pts[static_cast<std::size_t>(r * board.cols + c + 1)] - pts[static_cast<std::size_t>(r * board.cols + c)];
+            const cv::Point2f dd = pts[at(r, c + 1)] - pts[at(r, c)];
             spacing = std::min(spacing, std::hypot(static_cast<double>(dd.x), static_cast<double>(dd.y)));
           }
         const int half = std::clamp(static_cast<int>(spacing * 0.35), 2, 15);
@@ -111,7 +114,7 @@ BoardDetection detect_board(const ImageView& image, const BoardModel& board) noe
       found = cv::findCirclesGrid(grey, size, pts,
                                   board.kind == BoardKind::circles ? cv::CALIB_CB_SYMMETRIC_GRID : cv::CALIB_CB_ASYMMETRIC_GRID);
     }
-    if (!found || pts.size() != static_cast<std::size_t>(board.cols * board.rows)) {
+    if (!found || pts.size() != static_cast<std::size_t>(board.cols) * static_cast<std::size_t>(board.rows)) {
       d.reason = std::string("no ") + to_string(board.kind) + " " + std::to_string(board.cols) + "x" +
                  std::to_string(board.rows) + " found";
       return d;
@@ -271,7 +274,7 @@ IntrinsicsRun run_intrinsics(const std::vector<const IntrinsicsView*>& views, co
     if (cov.Compute(blocks, &problem)) {
       double m[100];
       cov.GetCovarianceBlock(k, k, m);
-      for (int i = 0; i < 10; ++i) run.stddev[static_cast<std::size_t>(i)] = std::sqrt(std::max(0.0, m[i * 11] * s2));
+      for (int i = 0; i < 10; ++i) run.stddev[static_cast<std::size_t>(i)] = std::sqrt(std::max(0.0, m[static_cast<std::ptrdiff_t>(i) * 11] * s2));
     } else {
       run.stddev.fill(std::numeric_limits<double>::infinity());
     }
@@ -282,7 +285,8 @@ IntrinsicsRun run_intrinsics(const std::vector<const IntrinsicsView*>& views, co
 
 }  // namespace
 
-IntrinsicsReport calibrate_camera_intrinsics(std::span<const IntrinsicsView> views, const IntrinsicsOptions& o) noexcept {
+// The body of calibrate_camera_intrinsics; throws what OpenCV or the allocator throw.
+static IntrinsicsReport calibrate_camera_intrinsics_unguarded(std::span<const IntrinsicsView> views, const IntrinsicsOptions& o) {
   IntrinsicsReport rep;
   rep.status = CalibrationStatus::bad_input;
   if (std::string p = board_model_problem(o.board); !p.empty()) {
@@ -293,7 +297,7 @@ IntrinsicsReport calibrate_camera_intrinsics(std::span<const IntrinsicsView> vie
     rep.reason = "image size unknown";
     return rep;
   }
-  const std::size_t n = static_cast<std::size_t>(o.board.cols * o.board.rows);
+  const std::size_t n = static_cast<std::size_t>(o.board.cols) * static_cast<std::size_t>(o.board.rows);
   for (const IntrinsicsView& v : views) {
     if (v.points_px.size() != n) {
       rep.reason = v.name + ": expected " + std::to_string(n) + " board points, got " + std::to_string(v.points_px.size());
@@ -427,18 +431,18 @@ IntrinsicsReport calibrate_camera_intrinsics(std::span<const IntrinsicsView> vie
 
   // Coverage by the detected points of the used views.
   const int g = std::clamp(o.coverage_grid, 2, 64);
-  std::vector<char> cell(static_cast<std::size_t>(g * g), 0);
+  std::vector<char> cell(static_cast<std::size_t>(g) * static_cast<std::size_t>(g), 0);
   for (std::size_t i = 0; i < views.size(); ++i) {
     if (!is_used[i]) continue;
     for (const Eigen::Vector2d& p : views[i].points_px) {
       const int cu = std::clamp(static_cast<int>(p.x() / o.width * g), 0, g - 1);
       const int cv_ = std::clamp(static_cast<int>(p.y() / o.height * g), 0, g - 1);
-      cell[static_cast<std::size_t>(cv_ * g + cu)] = 1;
+      cell[static_cast<std::size_t>(cv_) * static_cast<std::size_t>(g) + static_cast<std::size_t>(cu)] = 1;
     }
   }
   rep.coverage = static_cast<double>(std::count(cell.begin(), cell.end(), 1)) / (g * g);
   rep.corners_covered = {cell[0] != 0, cell[static_cast<std::size_t>(g - 1)] != 0,
-                         cell[static_cast<std::size_t>((g - 1) * g)] != 0, cell[static_cast<std::size_t>(g * g - 1)] != 0};
+                         cell[static_cast<std::size_t>(g - 1) * static_cast<std::size_t>(g)] != 0, cell[static_cast<std::size_t>(g) * static_cast<std::size_t>(g) - 1] != 0};
   static constexpr std::array<const char*, 4> corner_names = {"top-left", "top-right", "bottom-left", "bottom-right"};
   std::string missing;
   for (std::size_t k = 0; k < 4; ++k)
@@ -462,6 +466,24 @@ IntrinsicsReport calibrate_camera_intrinsics(std::span<const IntrinsicsView> vie
   }
   rep.status = CalibrationStatus::ok;
   return rep;
+}
+
+IntrinsicsReport calibrate_camera_intrinsics(std::span<const IntrinsicsView> views, const IntrinsicsOptions& o) noexcept {
+  // noexcept for the callers (the CLI, the daemon): an exception from OpenCV or the allocator
+  // becomes a refusal that says so, never std::terminate.
+  const auto failed = [](const std::string& why) {
+    IntrinsicsReport r;
+    r.status = CalibrationStatus::failed;
+    r.reason = "internal error: " + why;
+    return r;
+  };
+  try {
+    return calibrate_camera_intrinsics_unguarded(views, o);
+  } catch (const std::exception& e) {
+    return failed(e.what());
+  } catch (...) {
+    return failed("unknown exception");
+  }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -560,7 +582,7 @@ PlateModel parse_plate_text(const std::string& text) {
     double v[3];
     bool numeric = true;
     for (int k = 0; k < 3; ++k) {
-      const std::string& t = f[static_cast<std::size_t>(k + 1)];
+      const std::string& t = f[static_cast<std::size_t>(k) + 1];
       char* end = nullptr;
       v[k] = std::strtod(t.c_str(), &end);
       if (t.empty() || end != t.c_str() + t.size() || !std::isfinite(v[k])) numeric = false;

@@ -173,8 +173,9 @@ Vector6d stddev_from_covariance(const Matrix6d& c) {
 
 }  // namespace
 
-HandEyeReport calibrate_hand_eye_from_plate_matched(std::span<const std::vector<std::optional<Eigen::Vector2d>>> pixels,
-                                                    const HandEyePlateOptions& o) noexcept {
+// The body of calibrate_hand_eye_from_plate_matched; throws what OpenCV or the allocator throw.
+static HandEyeReport calibrate_hand_eye_from_plate_matched_unguarded(std::span<const std::vector<std::optional<Eigen::Vector2d>>> pixels,
+                                                    const HandEyePlateOptions& o) {
   HandEyeReport rep;
   rep.status = CalibrationStatus::bad_input;
   if (std::string p = camera_model_problem(o.camera); !p.empty()) {
@@ -287,6 +288,25 @@ HandEyeReport calibrate_hand_eye_from_plate_matched(std::span<const std::vector<
   }
   rep.status = CalibrationStatus::ok;
   return rep;
+}
+
+HandEyeReport calibrate_hand_eye_from_plate_matched(std::span<const std::vector<std::optional<Eigen::Vector2d>>> pixels,
+                                                    const HandEyePlateOptions& o) noexcept {
+  // noexcept for the callers (the CLI, the daemon): an exception from OpenCV or the allocator
+  // becomes a refusal that says so, never std::terminate.
+  const auto failed = [](const std::string& why) {
+    HandEyeReport r;
+    r.status = CalibrationStatus::failed;
+    r.reason = "internal error: " + why;
+    return r;
+  };
+  try {
+    return calibrate_hand_eye_from_plate_matched_unguarded(pixels, o);
+  } catch (const std::exception& e) {
+    return failed(e.what());
+  } catch (...) {
+    return failed("unknown exception");
+  }
 }
 
 namespace {
@@ -479,8 +499,9 @@ PlateMatch match_plate(const std::vector<Eigen::Vector2d>& detections, const Pla
 
 }  // namespace
 
-HandEyeReport calibrate_hand_eye_from_plate(std::span<const std::vector<Eigen::Vector2d>> detections,
-                                            const HandEyePlateOptions& o) noexcept {
+// The body of calibrate_hand_eye_from_plate; throws what OpenCV or the allocator throw.
+static HandEyeReport calibrate_hand_eye_from_plate_unguarded(std::span<const std::vector<Eigen::Vector2d>> detections,
+                                            const HandEyePlateOptions& o) {
   HandEyeReport rep;
   if (std::string p = camera_model_problem(o.camera); !p.empty()) {
     rep.reason = "camera: " + p;
@@ -542,6 +563,25 @@ HandEyeReport calibrate_hand_eye_from_plate(std::span<const std::vector<Eigen::V
   rep.matches = std::move(matches);
   rep.warnings.insert(rep.warnings.begin(), warnings.begin(), warnings.end());
   return rep;
+}
+
+HandEyeReport calibrate_hand_eye_from_plate(std::span<const std::vector<Eigen::Vector2d>> detections,
+                                            const HandEyePlateOptions& o) noexcept {
+  // noexcept for the callers (the CLI, the daemon): an exception from OpenCV or the allocator
+  // becomes a refusal that says so, never std::terminate.
+  const auto failed = [](const std::string& why) {
+    HandEyeReport r;
+    r.status = CalibrationStatus::failed;
+    r.reason = "internal error: " + why;
+    return r;
+  };
+  try {
+    return calibrate_hand_eye_from_plate_unguarded(detections, o);
+  } catch (const std::exception& e) {
+    return failed(e.what());
+  } catch (...) {
+    return failed("unknown exception");
+  }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -623,7 +663,8 @@ cv::Mat cv_vec(const Eigen::Vector3d& t) {
 
 }  // namespace
 
-HandEyeAxXbReport calibrate_hand_eye_ax_xb(std::span<const HandEyeStation> stations, const HandEyeAxXbOptions& o) noexcept {
+// The body of calibrate_hand_eye_ax_xb; throws what OpenCV or the allocator throw.
+static HandEyeAxXbReport calibrate_hand_eye_ax_xb_unguarded(std::span<const HandEyeStation> stations, const HandEyeAxXbOptions& o) {
   HandEyeAxXbReport out;
   HandEyeReport& rep = out.hand_eye;
   rep.status = CalibrationStatus::bad_input;
@@ -823,6 +864,24 @@ HandEyeAxXbReport calibrate_hand_eye_ax_xb(std::span<const HandEyeStation> stati
   }
   rep.status = CalibrationStatus::ok;
   return out;
+}
+
+HandEyeAxXbReport calibrate_hand_eye_ax_xb(std::span<const HandEyeStation> stations, const HandEyeAxXbOptions& o) noexcept {
+  // noexcept for the callers (the CLI, the daemon): an exception from OpenCV or the allocator
+  // becomes a refusal that says so, never std::terminate.
+  const auto failed = [](const std::string& why) {
+    HandEyeAxXbReport r;
+    r.hand_eye.status = CalibrationStatus::failed;
+    r.hand_eye.reason = "internal error: " + why;
+    return r;
+  };
+  try {
+    return calibrate_hand_eye_ax_xb_unguarded(stations, o);
+  } catch (const std::exception& e) {
+    return failed(e.what());
+  } catch (...) {
+    return failed("unknown exception");
+  }
 }
 
 }  // namespace cellalign

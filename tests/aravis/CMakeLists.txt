@@ -12,6 +12,11 @@ add_dependencies(test_aravis_camera cellalign-fake-camera)
 gtest_discover_tests(test_aravis_camera DISCOVERY_TIMEOUT 60
   PROPERTIES TIMEOUT 120 RESOURCE_LOCK gige_loopback_3956)
 
+# Frame-to-trigger ordering across wall-clock steps (no camera needed).
+add_executable(test_frame_order ${CMAKE_CURRENT_SOURCE_DIR}/test_frame_order.cpp)
+target_link_libraries(test_frame_order PRIVATE cellalign_aravis GTest::gtest GTest::gtest_main cellalign_warnings)
+gtest_discover_tests(test_frame_order DISCOVERY_TIMEOUT 60)
+
 # The fake camera through plain libaravis: it honours TriggerMode.
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(ARAVIS REQUIRED IMPORTED_TARGET aravis-0.8)

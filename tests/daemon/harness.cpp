@@ -337,9 +337,10 @@ OwnCell::OwnCell(const std::string& test_name, OwnCellOptions options)
   const KukaPose first = kuka_from_transform(frames_.cell.session.observations.front().base_from_flange);
   char start[200];
   std::snprintf(start, sizeof start, "%.6f,%.6f,%.6f,%.6f,%.6f,%.6f", first.x, first.y, first.z, first.a, first.b, first.c);
-  robot_.start({tool("cellalign-robot-sim"), "--target", "127.0.0.1:" + std::to_string(rsi_port), "--expect-answers", "--start",
-                start},
-               (dir_ / "robot-sim.log").string());
+  std::vector<std::string> robot_args{tool("cellalign-robot-sim"), "--target", "127.0.0.1:" + std::to_string(rsi_port),
+                                      "--expect-answers", "--start", start};
+  if (options.robot_realtime) robot_args.emplace_back("--realtime");
+  robot_.start(robot_args, (dir_ / "robot-sim.log").string());
   if (!robot_.wait_for_line("ready", 10s)) throw std::runtime_error("the robot simulator did not start");
   select_frame(0);
   start_daemon();
@@ -410,6 +411,13 @@ void OwnCell::robot_command(const std::string& line) {
   if (!robot_.write_line(line)) throw std::runtime_error("the robot simulator is gone");
   // The simulator answers only errors; give its stdin reader (5 ms poll) a moment.
   std::this_thread::sleep_for(30ms);
+}
+
+json OwnCell::robot_statistics() {
+  if (!robot_.write_line("stats")) throw std::runtime_error("the robot simulator is gone");
+  const auto line = robot_.wait_for_line("{", 5s);
+  if (!line) throw std::runtime_error("the robot simulator did not report its statistics");
+  return json::parse(*line);
 }
 
 std::vector<std::size_t> OwnCell::observations_of_point(std::size_t point) const {

@@ -139,6 +139,9 @@ class PlcClient {
 struct OwnCellOptions {
   std::string camera_address;  // 127.0.0.x, one per test
   nlohmann::json config_patch = nlohmann::json::object();  // merged into the daemon config
+  // The robot simulator at SCHED_FIFO (as a controller is hard real-time; its own lateness on a
+  // loaded machine would otherwise count as missed answers). Needs the permission.
+  bool robot_realtime = false;
 };
 
 class OwnCell {
@@ -163,6 +166,10 @@ class OwnCell {
   void kill_daemon();     // SIGKILL, reaped
   void start_daemon();    // on the same config and state directory; waits until up
   bool daemon_running();
+  pid_t daemon_pid() const { return daemon_.pid(); }
+  // The robot simulator's statistics (its "stats" JSON line: answers on time, late, timeouts).
+  // Throws when it does not answer within 5 s.
+  nlohmann::json robot_statistics();
 
   // The observation indices of point p (0-based) in the simulated session.
   std::vector<std::size_t> observations_of_point(std::size_t point) const;

@@ -7,6 +7,7 @@
 #include <filesystem>
 #include <fstream>
 #include <sstream>
+#include <sys/mount.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -171,6 +172,81 @@ TEST_F(ControllerStorage, UnwritableJobDirectoryIsStorageFailedAndLosesNothing) 
   restarted->restore();
   EXPECT_EQ(restarted->registers(0)[5], 2);
   EXPECT_EQ(restarted->registers(0)[1], c->registers(0)[1]);
+}
+
+// A real filesystem that fills up, then turns read-only, under a running job: a small tmpfs
+// mounted as the state directory (needs root and mount permission; skipped otherwise).
+class SmallFilesystem {
+ public:
+  explicit SmallFilesystem(fs::path where) : where_(std::move(where)) {
+    fs::create_directories(where_);
+    mounted_ = ::mount("tmpfs", where_.c_str(), "tmpfs", 0, "size=48m,mode=0750") == 0;
+  }
+  ~SmallFilesystem() {
+    if (mounted_) ::umount2(where_.c_str(), MNT_DETACH);
+  }
+  SmallFilesystem(const SmallFilesystem&) = delete;
+  SmallFilesystem& operator=(const SmallFilesystem&) = delete;
+  bool mounted() const { return mounted_; }
+  // Writes a filler file until the filesystem says ENOSPC; returns the bytes written.
+  std::size_t fill() {
+    std::ofstream out(where_ / "filler", std::ios::binary);
+    const std::string block(64 * 1024, 'x');
+    std::size_t n = 0;
+    while (out.write(block.data(), static_cast<std::streamsize>(block.size())) && out.flush()) n += block.size();
+    return n;
+  }
+  void empty() { fs::remove(where_ / "filler"); }
+  bool set_read_only(bool ro) {
+    return ::mount("tmpfs", where_.c_str(), "tmpfs", ro ? (MS_REMOUNT | MS_RDONLY) : static_cast<unsigned long>(MS_REMOUNT), "size=48m,mode=0750") == 0;
+  }
+
+ private:
+  fs::path where_;
+  bool mounted_ = false;
+};
+
+TEST_F(ControllerStorage, FilesystemFullThenReadOnlyMidJobIsStorageFailedAndLosesNothing) {
+  SmallFilesystem small(dir_ / "small");
+  if (!small.mounted()) GTEST_SKIP() << "cannot mount a tmpfs here (needs root and CAP_SYS_ADMIN)";
+  const fs::path state = dir_ / "small" / "state";
+  JobStore store(state, 2);
+  ASSERT_TRUE(store.open().ok());
+  auto c = controller(store);
+  ASSERT_EQ(run(*c, PlcCommandCode::new_job, 0, 9), ResultCode::ok);
+  ASSERT_EQ(run(*c, PlcCommandCode::capture, 1), ResultCode::ok);
+  const fs::path job = store.job_directory(c->current_serial());
+  ASSERT_EQ(observations_on_disk(job), 1u);
+
+  // Full: ENOSPC while the frame is written.
+  ASSERT_GT(small.fill(), 0u);
+  EXPECT_EQ(run(*c, PlcCommandCode::capture, 2), ResultCode::storage_failed);
+  EXPECT_EQ(c->machine_snapshot().captures().size(), 1u);
+  EXPECT_EQ(observations_on_disk(job), 1u);
+  EXPECT_EQ(c->registers(0)[2], static_cast<std::uint16_t>(ResultCode::storage_failed));
+
+  // Space again: the job carries on.
+  small.empty();
+  ASSERT_EQ(run(*c, PlcCommandCode::capture, 2), ResultCode::ok);
+  EXPECT_EQ(observations_on_disk(job), 2u);
+
+  // Read-only (EROFS even for root).
+  ASSERT_TRUE(small.set_read_only(true));
+  EXPECT_EQ(run(*c, PlcCommandCode::capture, 3), ResultCode::storage_failed);
+  EXPECT_EQ(run(*c, PlcCommandCode::new_job, 0, 10), ResultCode::storage_failed);
+  EXPECT_EQ(c->machine_snapshot().captures().size(), 2u);
+  EXPECT_EQ(observations_on_disk(job), 2u);
+
+  // A restart on the read-only disk finds the job as the PLC last saw it persisted.
+  JobStore again(state, 2);
+  auto restarted = controller(again);
+  restarted->restore();
+  EXPECT_EQ(restarted->registers(0)[5], 2);
+  EXPECT_EQ(restarted->registers(0)[4], 9);
+
+  ASSERT_TRUE(small.set_read_only(false));
+  EXPECT_EQ(run(*c, PlcCommandCode::capture, 3), ResultCode::ok);
+  EXPECT_EQ(observations_on_disk(job), 3u);
 }
 
 TEST_F(ControllerStorage, UnusableStateDirectoryRefusesNewJobs) {

@@ -1,6 +1,7 @@
 // AravisCamera: see the header for the thread map. Every libaravis call that can fail takes a
 // GError and its message ends up in CaptureResult::reason or CameraStatus::last_error.
 #include "cellalign/aravis/aravis_camera.hpp"
+#include "cellalign/aravis/frame_order.hpp"
 
 #include <arv.h>
 #include <arpa/inet.h>
@@ -20,6 +21,10 @@
 
 namespace cellalign {
 namespace {
+
+// Wall clock against CLOCK_MONOTONIC within a capture: NTP slews by at most 500 ppm (0.5 ms/s
+// over a 3 s timeout is 1.5 ms); anything beyond 20 ms is a step.
+constexpr std::int64_t kClockStepToleranceNs = 20'000'000;
 
 HostTimeNs monotonic_now_ns() noexcept {
   timespec ts{};
@@ -453,8 +458,9 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
   // Requeue whatever is waiting: a frame from an earlier timed-out trigger is not this one.
   while (ArvBuffer* stale = arv_stream_try_pop_buffer(c.stream)) arv_stream_push_buffer(c.stream, stale);
 
-  const guint64 trigger_real_ns = static_cast<guint64>(g_get_real_time()) * 1000u;
-  const HostTimeNs trigger_host_ns = monotonic_now_ns();
+  const aravis::TriggerClocks trigger_clocks{static_cast<std::int64_t>(g_get_real_time()) * 1000,
+                                             static_cast<std::int64_t>(monotonic_now_ns())};
+  const HostTimeNs trigger_host_ns = trigger_clocks.monotonic_ns;
   GError* gerr = nullptr;
   arv_camera_software_trigger(c.camera, &gerr);
   if (gerr) {
@@ -483,9 +489,26 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     }
     // The receive thread stamps a buffer with the host's real time when its first packet came
     // in: anything started before our trigger was sent answers an earlier trigger.
-    if (arv_buffer_get_system_timestamp(buf) < trigger_real_ns) {
+    std::int64_t step_ns = 0;
+    const aravis::FrameOrder order =
+        aravis::order_of_frame(arv_buffer_get_system_timestamp(buf), trigger_clocks,
+                               static_cast<std::int64_t>(g_get_real_time()) * 1000,
+                               static_cast<std::int64_t>(monotonic_now_ns()), kClockStepToleranceNs, step_ns);
+    if (order == aravis::FrameOrder::earlier_trigger) {
       arv_stream_push_buffer(c.stream, buf);
       continue;
+    }
+    if (order == aravis::FrameOrder::clock_stepped) {
+      arv_stream_push_buffer(c.stream, buf);
+      char why[160];
+      std::snprintf(why, sizeof why, ": the host's wall clock was stepped by %+.3f s during the capture; the frame "
+                    "cannot be told from an earlier trigger's, capture again", static_cast<double>(step_ns) * 1e-9);
+      r.status = CaptureStatus::error;
+      r.reason = c.description + why;
+      std::lock_guard slock(status_mutex);
+      ++stat.frames_rejected;
+      stat.last_error = r.reason;
+      return r;
     }
     consecutive_timeouts = 0;
     const ArvBufferStatus bs = arv_buffer_get_status(buf);

@@ -1,0 +1,301 @@
+// soak_cell: the daemon under a cell's steady load for a bounded time, with its resources watched.
+//
+//   - the robot simulator sends RSI every 4 ms (250 Hz) in answer mode and counts, as the
+//     controller does, every cycle whose answer came late or not at all;
+//   - N Modbus clients (default 16, each its own connection) read the 40-register state block at
+//     50 Hz each, timer-driven; each times its requests and watches the heartbeat register;
+//   - one more client is the PLC: a job loop (NEW_JOB, a CAPTURE of every observation of the
+//     simulated cell with the robot driven there first, SOLVE) repeating until the time is up;
+//   - the fake GigE camera serves the frame of each pose on request.
+// cellalignd's resident memory and open file descriptors are read from /proc at start, after
+// the first job (warm-up: buffers and caches reach their working size) and at the end, each
+// time between jobs (idle). Printed as a table; the exit status says whether every bound held.
+//
+// Bounds (exit 1 when one fails):
+//   every job solves (result code 0) and its frame is within 1 mm of the truth at every point;
+//   no Modbus request fails; heartbeat never unchanged for more than --max-heartbeat-gap-ms
+//   (default 1000: the contract's 200 ms plus room for a loaded 2-core CI machine);
+//   RSI cycles the controller saw unanswered in time: at most 0.1 % of those sent (the
+//   simulator runs SCHED_FIFO, as a controller is hard real-time; the daemon's RSI thread too);
+//   resident memory at the end at most --max-rss-growth-mib (default 16) above the warm-up value;
+//   open descriptors and threads at the end equal to their warm-up counts.
+//
+//   soak_cell [--seconds S (default 180)] [--clients N (16)] [--poll-hz F (50)]
+//             [--camera-address 127.0.0.42] [--max-rss-growth-mib M] [--max-heartbeat-gap-ms G]
+#include <algorithm>
+#include <atomic>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "harness.hpp"
+
+namespace {
+
+using namespace cellalign;
+using namespace cellalign::e2e;
+using SteadyClock = std::chrono::steady_clock;
+using nlohmann::json;
+
+struct Resources {
+  long rss_kib = -1;
+  long threads = -1;
+  long fds = -1;
+};
+
+// VmRSS and Threads from /proc/PID/status, the entries of /proc/PID/fd.
+Resources resources_of(pid_t pid) {
+  Resources r;
+  std::ifstream status("/proc/" + std::to_string(pid) + "/status");
+  std::string line;
+  while (std::getline(status, line)) {
+    if (line.rfind("VmRSS:", 0) == 0) r.rss_kib = std::atol(line.c_str() + 6);
+    if (line.rfind("Threads:", 0) == 0) r.threads = std::atol(line.c_str() + 8);
+  }
+  std::error_code ec;
+  long n = 0;
+  for (auto it = std::filesystem::directory_iterator("/proc/" + std::to_string(pid) + "/fd", ec);
+       !ec && it != std::filesystem::directory_iterator(); it.increment(ec))
+    ++n;
+  if (!ec) r.fds = n;
+  return r;
+}
+
+double percentile(std::vector<double>& v, double q) {
+  if (v.empty()) return 0;
+  const std::size_t i = std::min(v.size() - 1, static_cast<std::size_t>(q * static_cast<double>(v.size() - 1) + 0.5));
+  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(i), v.end());
+  return v[i];
+}
+
+// One HMI-like client: reads the state block at `hz`, timer-driven (sleep_until a fixed
+// schedule, so a slow answer does not shift later requests).
+struct Poller {
+  std::vector<double> response_ms;
+  std::uint64_t errors = 0;
+  double max_heartbeat_gap_ms = 0;
+  std::string first_error;
+
+  void run(int port, double hz, const std::atomic<bool>& stop) {
+    try {
+      PlcClient client(port);
+      const auto period = std::chrono::duration_cast<SteadyClock::duration>(std::chrono::duration<double>(1.0 / hz));
+      auto next = SteadyClock::now();
+      std::optional<std::uint16_t> heartbeat;
+      SteadyClock::time_point changed = SteadyClock::now();
+      while (!stop.load()) {
+        next += period;
+        const auto t0 = SteadyClock::now();
+        try {
+          const StateBlock s = client.state();
+          const auto t1 = SteadyClock::now();
+          response_ms.push_back(std::chrono::duration<double, std::milli>(t1 - t0).count());
+          if (!heartbeat || *heartbeat != s.r[3]) {
+            if (heartbeat)
+              max_heartbeat_gap_ms =
+                  std::max(max_heartbeat_gap_ms, std::chrono::duration<double, std::milli>(t1 - changed).count());
+            heartbeat = s.r[3];
+            changed = t1;
+          }
+        } catch (const std::exception& e) {
+          if (errors++ == 0) first_error = e.what();
+        }
+        std::this_thread::sleep_until(next);
+      }
+    } catch (const std::exception& e) {
+      ++errors;
+      first_error = e.what();
+    }
+  }
+};
+
+struct Args {
+  double seconds = 180;
+  int clients = 16;
+  double poll_hz = 50;
+  std::string camera_address = "127.0.0.42";
+  double max_rss_growth_mib = 16;
+  double max_heartbeat_gap_ms = 1000;
+};
+
+Args parse(int argc, char** argv) {
+  Args a;
+  for (int i = 1; i < argc; ++i) {
+    const std::string s = argv[i];
+    const bool has = i + 1 < argc;
+    if (s == "--seconds" && has) a.seconds = std::atof(argv[++i]);
+    else if (s == "--clients" && has) a.clients = std::atoi(argv[++i]);
+    else if (s == "--poll-hz" && has) a.poll_hz = std::atof(argv[++i]);
+    else if (s == "--camera-address" && has) a.camera_address = argv[++i];
+    else if (s == "--max-rss-growth-mib" && has) a.max_rss_growth_mib = std::atof(argv[++i]);
+    else if (s == "--max-heartbeat-gap-ms" && has) a.max_heartbeat_gap_ms = std::atof(argv[++i]);
+    else {
+      std::fprintf(stderr,
+                   "usage: soak_cell [--seconds S] [--clients N] [--poll-hz F] [--camera-address 127.0.0.x]\n"
+                   "                 [--max-rss-growth-mib M] [--max-heartbeat-gap-ms G]\n");
+      std::exit(2);
+    }
+  }
+  if (a.seconds <= 0 || a.clients < 0 || a.poll_hz <= 0) {
+    std::fprintf(stderr, "soak_cell: --seconds and --poll-hz must be > 0, --clients >= 0\n");
+    std::exit(2);
+  }
+  return a;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  const Args args = parse(argc, argv);
+  try {
+    // The RSI thread as in production (SCHED_FIFO when permitted); room for every client; a
+    // short job history (each job keeps its 24 frames).
+    OwnCellOptions options{args.camera_address};
+    options.config_patch = {{"robot_link", {{"rsi", {{"realtime", true}}}}},
+                            {"plc", {{"max_connections", args.clients + 4}}},
+                            {"storage", {{"keep_jobs", 3}}}};
+    options.robot_realtime = true;
+    OwnCell cell("soak-cell", options);
+    const pid_t daemon = cell.daemon_pid();
+    const Resources at_start = resources_of(daemon);
+    const json robot_before = cell.robot_statistics();
+
+    std::atomic<bool> stop{false};
+    std::vector<Poller> pollers(static_cast<std::size_t>(args.clients));
+    std::vector<std::thread> threads;
+    for (auto& p : pollers) threads.emplace_back([&p, &cell, &args, &stop] { p.run(cell.plc_port(), args.poll_hz, stop); });
+
+    PlcClient plc(cell.plc_port());
+    const auto& session = cell.frames().cell.session;
+    const auto t_start = SteadyClock::now();
+    const auto deadline = t_start + std::chrono::duration_cast<SteadyClock::duration>(std::chrono::duration<double>(args.seconds));
+    int jobs = 0, jobs_failed = 0, captures = 0, captures_refused = 0;
+    double worst_point_mm = 0;
+    std::string first_failure;
+    Resources after_warmup;
+    std::vector<double> job_s;
+    std::vector<Resources> per_job;  // after each job (idle)
+    do {
+      const auto tj = SteadyClock::now();
+      const std::uint16_t job_number = static_cast<std::uint16_t>(jobs % 60000 + 1);
+      StateBlock s = plc.run(PlcCommandCode::new_job, 0, job_number);
+      bool failed = s.code() != 0;
+      for (std::size_t k = 0; k < session.observations.size() && !failed; ++k) {
+        cell.position(k);
+        std::this_thread::sleep_for(250ms);  // settled: the stillness window (200 ms) is full
+        s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(session.observations[k].point + 1), 0);
+        ++captures;
+        if (s.code() != 0) {
+          ++captures_refused;
+          if (first_failure.empty())
+            first_failure = "job " + std::to_string(jobs + 1) + " capture " + std::to_string(k) + ": " +
+                            to_string(static_cast<ResultCode>(s.code()));
+        }
+      }
+      s = plc.run(PlcCommandCode::solve, 0, 0, 60s);
+      if (s.code() != 0) {
+        failed = true;
+        if (first_failure.empty())
+          first_failure = "job " + std::to_string(jobs + 1) + " solve: " + to_string(static_cast<ResultCode>(s.code()));
+      } else {
+        const FrameError e = frame_error(s.frame(), cell.frames().cell);
+        worst_point_mm = std::max(worst_point_mm, e.point_max_mm);
+        if (e.point_max_mm > 1.0) {
+          failed = true;
+          if (first_failure.empty()) first_failure = "job " + std::to_string(jobs + 1) + " frame off by " + std::to_string(e.point_max_mm) + " mm";
+        }
+      }
+      ++jobs;
+      if (failed) ++jobs_failed;
+      job_s.push_back(std::chrono::duration<double>(SteadyClock::now() - tj).count());
+      per_job.push_back(resources_of(daemon));
+      if (jobs == 1) after_warmup = per_job.back();
+    } while (SteadyClock::now() < deadline);
+    const Resources at_end = resources_of(daemon);
+    stop = true;
+    for (auto& t : threads) t.join();
+    const json robot_after = cell.robot_statistics();
+    const double elapsed_s = std::chrono::duration<double>(SteadyClock::now() - t_start).count();
+
+    std::vector<double> all;
+    std::uint64_t modbus_errors = 0;
+    double heartbeat_gap = 0;
+    std::string modbus_first_error;
+    for (auto& p : pollers) {
+      all.insert(all.end(), p.response_ms.begin(), p.response_ms.end());
+      modbus_errors += p.errors;
+      heartbeat_gap = std::max(heartbeat_gap, p.max_heartbeat_gap_ms);
+      if (modbus_first_error.empty()) modbus_first_error = p.first_error;
+    }
+    const auto counter = [&](const char* key) {
+      return robot_after.value(key, std::int64_t{0}) - robot_before.value(key, std::int64_t{0});
+    };
+    const std::int64_t rsi_sent = counter("sent");
+    const std::int64_t rsi_timeouts = counter("timeouts");
+    const std::int64_t rsi_late = counter("late_answers");
+    const double rss_growth_mib = static_cast<double>(at_end.rss_kib - after_warmup.rss_kib) / 1024.0;
+
+    std::printf("soak_cell: %.0f s, %d jobs of %zu captures (%d refused, %d jobs failed), %d state-block clients at %.0f Hz\n\n",
+                elapsed_s, jobs, session.observations.size(), captures_refused, jobs_failed, args.clients, args.poll_hz);
+    std::printf("| %-42s | %12s |\n|%s|%s|\n", "measure", "value", std::string(44, '-').c_str(), std::string(14, '-').c_str());
+    const auto line = [](const char* what, const std::string& v) { std::printf("| %-42s | %12s |\n", what, v.c_str()); };
+    // Fixed-point with `digits` decimals.
+    const auto num = [](double v, int digits) {
+      char b[64];
+      std::snprintf(b, sizeof b, "%.*f", digits, v);
+      return std::string(b);
+    };
+    line("jobs (failed)", std::to_string(jobs) + " (" + std::to_string(jobs_failed) + ")");
+    line("job time median (s)", num(percentile(job_s, 0.5), 1));
+    line("worst locating point vs truth (mm)", num(worst_point_mm, 3));
+    line("RSI cycles sent by the controller", std::to_string(rsi_sent));
+    line("RSI cycles unanswered in time (timeouts)", std::to_string(rsi_timeouts));
+    line("  of which answered late", std::to_string(rsi_late));
+    line("Modbus state reads", std::to_string(all.size()));
+    line("Modbus errors", std::to_string(modbus_errors));
+    line("Modbus response p50 (ms)", num(percentile(all, 0.50), 3));
+    line("Modbus response p99 (ms)", num(percentile(all, 0.99), 3));
+    line("Modbus response p99.9 (ms)", num(percentile(all, 0.999), 3));
+    line("Modbus response max (ms)", num(percentile(all, 1.0), 3));
+    line("heartbeat longest unchanged (ms)", num(heartbeat_gap, 1));
+    line("RSS start / warm-up / end (MiB)", num(static_cast<double>(at_start.rss_kib) / 1024.0, 1) + " / " +
+                                               num(static_cast<double>(after_warmup.rss_kib) / 1024.0, 1) + " / " +
+                                               num(static_cast<double>(at_end.rss_kib) / 1024.0, 1));
+    line("open fds start / warm-up / end", std::to_string(at_start.fds) + " / " + std::to_string(after_warmup.fds) + " / " +
+                                               std::to_string(at_end.fds));
+    line("threads start / warm-up / end", std::to_string(at_start.threads) + " / " + std::to_string(after_warmup.threads) +
+                                              " / " + std::to_string(at_end.threads));
+    std::printf("\nresident memory after each job (MiB):");
+    for (const Resources& r : per_job) std::printf(" %.1f", static_cast<double>(r.rss_kib) / 1024.0);
+    std::printf("\n");
+
+    std::vector<std::string> broken;
+    if (jobs_failed > 0 || captures_refused > 0) broken.push_back("jobs: " + first_failure);
+    if (modbus_errors > 0) broken.push_back("Modbus: " + std::to_string(modbus_errors) + " failed reads, first: " + modbus_first_error);
+    if (heartbeat_gap > args.max_heartbeat_gap_ms) broken.push_back("heartbeat unchanged for " + num(heartbeat_gap, 0) + " ms");
+    // A late answer is also a timeout of its cycle (the controller moved on without it).
+    if (static_cast<double>(rsi_timeouts) > 0.001 * static_cast<double>(rsi_sent))
+      broken.push_back("RSI: " + std::to_string(rsi_timeouts) + " of " + std::to_string(rsi_sent) + " cycles unanswered in time");
+    if (rss_growth_mib > args.max_rss_growth_mib)
+      broken.push_back("resident memory grew " + num(rss_growth_mib, 1) + " MiB after warm-up");
+    if (at_end.threads != after_warmup.threads)
+      broken.push_back("threads " + std::to_string(after_warmup.threads) + " -> " + std::to_string(at_end.threads));
+    if (at_end.fds != after_warmup.fds)
+      broken.push_back("open descriptors " + std::to_string(after_warmup.fds) + " -> " + std::to_string(at_end.fds));
+    if (at_end.rss_kib < 0 || at_end.fds < 0) broken.push_back("cellalignd's /proc entry could not be read");
+    std::printf("\nbounds: every job solves within 1 mm; no Modbus error; heartbeat gap <= %.0f ms; RSI cycles unanswered in time <= 0.1 %%;\n"
+                "RSS growth after warm-up <= %.0f MiB; descriptors and threads unchanged after warm-up\n",
+                args.max_heartbeat_gap_ms, args.max_rss_growth_mib);
+    for (const auto& b : broken) std::printf("FAILED: %s\n", b.c_str());
+    std::printf("%s (state directory %s)\n", broken.empty() ? "soak_cell: all bounds held" : "soak_cell: bounds broken",
+                cell.state_directory().c_str());
+    return broken.empty() ? 0 : 1;
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "soak_cell: %s\n", e.what());
+    return 1;
+  }
+}
