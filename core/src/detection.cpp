@@ -25,6 +25,7 @@
 
 #include <Eigen/Dense>
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -51,6 +52,8 @@ const char* to_string(DetectionStatus status) noexcept {
 namespace {
 
 constexpr double kPi = 3.14159265358979323846;
+constexpr double kInwardTrim = 2.0;  // holes: inward residuals beyond this many sigmas are wall-pulled
+
 constexpr double kCos35 = 0.8191520442889918;
 // Scale of the formal centre sigma (2 rms^2 / N per axis) to the true RMS error, calibrated on
 // rendered frames (texture and blur make neighbouring edge points correlated, so the formal value
@@ -269,6 +272,10 @@ struct EdgeHit {
   double strength = 0;  // signed gradient at the peak (grey / px), > 0
   double width = -1;    // sigma of the gradient peak from the Gaussian fit (< 0: not available)
   double step_width = -1;  // sigma from the step: contrast / (peak gradient sqrt(2 pi))
+  // Distance (px) to the nearest other gradient peak of the same sign and at least a quarter of
+  // this one's strength in the window; infinity when there is none. Holes: a second edge close
+  // by (the bore wall's) pulls this one's position.
+  double neighbour = std::numeric_limits<double>::infinity();
 };
 
 // Least-squares fit of a blurred step a + b Phi((x - t) / w) to the profile samples within about
@@ -334,9 +341,14 @@ std::optional<EdgeHit> locate_edge(const std::vector<double>& I, double t0, int 
   }
   // A peak on the window's rim is the flank of something outside the window.
   if (g[jmax - 1] > g[jmax] || g[jmax + 1] > g[jmax]) return std::nullopt;
+  double neighbour = std::numeric_limits<double>::infinity();
+  for (int j = 1; j + 1 < m; ++j)
+    if (j != jmax && g[j] >= 0.25 * g[jmax] && g[j] >= g[j - 1] && g[j] >= g[j + 1])
+      neighbour = std::min(neighbour, static_cast<double>(std::abs(j - jmax)));
   const double gm = g[jmax - 1], g0 = g[jmax], gp = g[jmax + 1];
   EdgeHit hit;
   hit.strength = g0;
+  hit.neighbour = neighbour;
   // A Gaussian-blurred step of height h has the peak gradient h / (sigma sqrt(2 pi)); the window's
   // ends give h. Robust where neighbouring edges of opposite sign narrow the peak (rings).
   const double step = sign * ((I[static_cast<std::size_t>(m - 1)] + I[static_cast<std::size_t>(m - 2)]) - (I[0] + I[1])) / 2;
@@ -355,7 +367,8 @@ std::optional<EdgeHit> locate_edge(const std::vector<double>& I, double t0, int 
   }
   if (!(std::abs(delta) <= 0.5)) delta = std::clamp(delta, -0.5, 0.5);
   hit.t = t0 + jmax + delta;
-  if (step_fit) {
+  // A step fit over a window holding a second edge would fit neither; the peak stays.
+  if (step_fit && !(outermost && neighbour < 2.0 * std::clamp(2.5 * (hit.width > 0 ? hit.width : 1.5), 3.0, 10.0))) {
     // Sigma of the step itself: the gradient peak's width less the central difference's base.
     const double w0 = hit.width > 0 ? std::sqrt(std::max(0.36, hit.width * hit.width - 0.33)) : 1.5;
     const auto t = fit_step(I, jmax + delta, w0, sign);
@@ -771,7 +784,7 @@ std::vector<Eigen::Vector2d> normal_pass(const Setup& s, const Ellipse& e, int s
       ok = s.sampler.sample(q.x(), q.y(), prof[static_cast<std::size_t>(j)]);
     }
     if (!ok) continue;
-    const auto hit = locate_edge(prof, t0, sign, !s.ring, s.ring);
+    const auto hit = locate_edge(prof, t0, sign, !s.ring, true);
     if (!hit) continue;
     pts.push_back(p + hit->t * nrm);
     const double wd = s.ring ? hit->step_width : hit->width;
@@ -781,6 +794,152 @@ std::vector<Eigen::Vector2d> normal_pass(const Setup& s, const Ellipse& e, int s
   return pts;
 }
 
+
+// ---------------------------------------------------------------------------------------------
+// Holes with a known plane normal: the circle itself in 3-D.
+//
+// A circle of radius R, centre C (camera frame, mm) on the plane with unit normal n is seen on
+// the cone of rays x (normalised, x = K^-1 u) with
+//   (n.C)^2 |x|^2 - 2 (n.C)(C.x)(n.x) + (|C|^2 - R^2)(n.x)^2 = 0,
+// from |lambda x - C| = R with lambda = (n.C)/(n.x) (the ray's point on the plane), times (n.x)^2.
+// That is x^T Q x = 0 with Q = (n.C)^2 I - (n.C)(C n^T + n C^T) + (|C|^2 - R^2) n n^T, and in
+// undistorted pixels Q_u = K^-T Q K^-1. Residual of edge point u: its Sampson distance to Q_u,
+//   r = (u~^T Q_u u~) / |grad_u (u~^T Q_u u~)|, grad = 2 (Q_u u~)_{0,1},
+// the first-order geometric distance in px. Three unknowns (C), fitted by Gauss-Newton; the image
+// of the centre is then K C exactly, with no pole construction on a general ellipse.
+//
+// Which edge points to trust: on the far side the bore wall shows as a band between the surface
+// edge and the image of the bottom edge. Where the band is narrow the two edges merge, or pull on
+// each other, and the measured edge lies inside the surface edge; never outside it. So the
+// trimming is one-sided: a point more than kInwardTrim robust sigmas inside the circle is taken
+// as pulled by the wall and left out, one outside only beyond 3 sigmas (texture, a scratch). The
+// wall's position is not predicted from the normal and the plate thickness: a normal 2 degrees
+// off moves the predicted band by t sin(2 deg), about 3 px at 220 mm, as much as the band itself
+// in a near-frontal view.
+struct HoleFit {
+  Eigen::Vector3d C = Eigen::Vector3d::Zero();
+  Eigen::Vector2d centre_u = Eigen::Vector2d::Zero();
+  double var = 0;  // per axis, px^2
+  double rms = 0;
+  std::vector<Eigen::Vector2d> inliers;
+};
+
+Eigen::Matrix3d circle_conic_px(const Eigen::Vector3d& C, const Eigen::Vector3d& n, double R, const Eigen::Matrix3d& Kinv) {
+  const double nc = n.dot(C);
+  const Eigen::Matrix3d Q = nc * nc * Eigen::Matrix3d::Identity() - nc * (C * n.transpose() + n * C.transpose()) +
+                            (C.squaredNorm() - R * R) * (n * n.transpose());
+  return Kinv.transpose() * Q * Kinv;
+}
+
+double sampson_px(const Eigen::Matrix3d& Qu, const Eigen::Vector2d& u) {
+  const Eigen::Vector3d uh = u.homogeneous();
+  const Eigen::Vector3d g = Qu * uh;
+  const double gn = 2 * std::hypot(g.x(), g.y());
+  return gn > 0 ? uh.dot(g) / gn : 0.0;
+}
+
+std::optional<HoleFit> fit_hole_with_normal(const std::vector<Eigen::Vector2d>& pts, const Lens& lens, Eigen::Vector3d n,
+                                            double R, const Eigen::Vector2d& centre0, double semi_major) {
+  if (pts.size() < 12 || !(semi_major > 0)) return std::nullopt;
+  n.normalize();
+  // Start: on the ray through the first centre estimate, at the depth the size gives.
+  const double f = 0.5 * (lens.K(0, 0) + lens.K(1, 1));
+  const Eigen::Vector3d ray = lens.Kinv * centre0.homogeneous();
+  HoleFit out;
+  out.C = ray / ray.z() * (f * R / semi_major);
+  std::vector<char> use(pts.size(), 1);
+  std::vector<double> r(pts.size());
+  double sigma = 1.0;
+  for (int round = 0; round < 4; ++round) {
+    // Which points: the wall band from the current circle, and residuals within 3 sigma.
+    const Eigen::Matrix3d Qu = circle_conic_px(out.C, n, R, lens.Kinv);
+    const Eigen::Vector3d ch = lens.K * out.C;
+    const double outside_sign = ch.dot(Qu * ch) > 0 ? -1.0 : 1.0;
+    std::size_t kept = 0;
+    for (std::size_t i = 0; i < pts.size(); ++i) {
+      bool ok = true;
+      if (ok && round > 0) {
+        // One-sided: the wall only ever pulls an edge point inwards (negative Sampson distance
+        // with Q positive outside), so inward residuals beyond noise are dropped, outward ones
+        // only as outliers.
+        const double ri = sampson_px(Qu, pts[i]) * outside_sign;
+        if (ri > 3 * sigma || ri < -kInwardTrim * sigma) ok = false;
+      }
+      use[i] = ok ? 1 : 0;
+      kept += ok ? 1 : 0;
+    }
+    if (kept < 12) return std::nullopt;
+    // Gauss-Newton on C (numeric Jacobian: three unknowns, a few hundred points).
+    for (int it = 0; it < 8; ++it) {
+      Eigen::Matrix3d N = Eigen::Matrix3d::Zero();
+      Eigen::Vector3d g = Eigen::Vector3d::Zero();
+      const Eigen::Matrix3d Q0 = circle_conic_px(out.C, n, R, lens.Kinv);
+      std::array<Eigen::Matrix3d, 3> Qp;
+      const double h = 1e-5 * out.C.norm();
+      for (int k = 0; k < 3; ++k) {
+        Eigen::Vector3d Cp = out.C;
+        Cp(k) += h;
+        Qp[static_cast<std::size_t>(k)] = circle_conic_px(Cp, n, R, lens.Kinv);
+      }
+      for (std::size_t i = 0; i < pts.size(); ++i) {
+        if (!use[i]) continue;
+        const double r0 = sampson_px(Q0, pts[i]);
+        Eigen::Vector3d J;
+        for (int k = 0; k < 3; ++k) J(k) = (sampson_px(Qp[static_cast<std::size_t>(k)], pts[i]) - r0) / h;
+        N += J * J.transpose();
+        g += J * r0;
+      }
+      N.diagonal() *= 1.0 + 1e-9;
+      const Eigen::Vector3d d = N.ldlt().solve(-g);
+      if (!d.allFinite()) return std::nullopt;
+      out.C += d;
+      if (d.norm() < 1e-7 * out.C.norm()) break;
+    }
+    // Residual scale (MAD) of the points in use.
+    const Eigen::Matrix3d Q1 = circle_conic_px(out.C, n, R, lens.Kinv);
+    std::vector<double> a;
+    for (std::size_t i = 0; i < pts.size(); ++i)
+      if (use[i]) a.push_back(std::abs(sampson_px(Q1, pts[i])));
+    std::nth_element(a.begin(), a.begin() + static_cast<std::ptrdiff_t>(a.size() / 2), a.end());
+    sigma = std::max(1.4826 * a[a.size() / 2], 0.02);
+  }
+  if (!(out.C.z() > 0) || !out.C.allFinite()) return std::nullopt;
+  // Covariance of C from the last normal equations, propagated to the image of the centre.
+  const Eigen::Matrix3d Qf = circle_conic_px(out.C, n, R, lens.Kinv);
+  const double h = 1e-5 * out.C.norm();
+  Eigen::Matrix3d N = Eigen::Matrix3d::Zero();
+  double ss = 0;
+  std::size_t m = 0;
+  std::array<Eigen::Matrix3d, 3> Qp;
+  for (int k = 0; k < 3; ++k) {
+    Eigen::Vector3d Cp = out.C;
+    Cp(k) += h;
+    Qp[static_cast<std::size_t>(k)] = circle_conic_px(Cp, n, R, lens.Kinv);
+  }
+  for (std::size_t i = 0; i < pts.size(); ++i) {
+    if (!use[i]) continue;
+    const double r0 = sampson_px(Qf, pts[i]);
+    Eigen::Vector3d J;
+    for (int k = 0; k < 3; ++k) J(k) = (sampson_px(Qp[static_cast<std::size_t>(k)], pts[i]) - r0) / h;
+    N += J * J.transpose();
+    ss += r0 * r0;
+    ++m;
+    out.inliers.push_back(pts[i]);
+  }
+  out.rms = std::sqrt(ss / static_cast<double>(m));
+  const Eigen::Matrix3d cov = std::max(out.rms * out.rms, 0.02 * 0.02) * N.inverse();
+  const Eigen::Vector3d kc = lens.K * out.C;
+  out.centre_u = kc.hnormalized();
+  Eigen::Matrix<double, 2, 3> Jc;
+  for (int k = 0; k < 3; ++k) {
+    Eigen::Vector3d Cp = out.C;
+    Cp(k) += h;
+    Jc.col(k) = ((lens.K * Cp).hnormalized() - out.centre_u) / h;
+  }
+  out.var = 0.5 * (Jc * cov * Jc.transpose()).trace();
+  if (!std::isfinite(out.var)) return std::nullopt;
+  return out;
+}
 
 Fine refine(const Setup& s, const Candidate& c) {
   const DetectionOptions& opt = *s.opt;
@@ -876,6 +1035,7 @@ Fine refine(const Setup& s, const Candidate& c) {
   };
   Eigen::Vector2d centre_u = outer.fit.ellipse.centre;
   double var = centre_var(outer);
+  std::optional<HoleFit> hole;
   if (s.ring && used.size() >= 2) {
     // Ellipse centres of concentric circles: e_k = c + r_k^2 v to first order (the exact form is
     // a ratio whose second-order term is r^2 sin^2(tilt) / Z^2 ~ 1e-4 of the offset). Weighted
@@ -895,6 +1055,14 @@ Fine refine(const Setup& s, const Candidate& c) {
     centre_u = {sol(0, 0), sol(0, 1)};
     var = Ninv(0, 0);
     d.perspective_corrected = true;
+  } else if (!s.ring && opt.plane_normal_camera && opt.plane_normal_camera->allFinite() &&
+             opt.plane_normal_camera->norm() > 0.5 &&
+             (hole = fit_hole_with_normal(outer.fit.inliers, s.lens, *opt.plane_normal_camera, s.radii[0],
+                                          outer.fit.ellipse.centre, outer.fit.ellipse.semi_major)) &&
+             (hole->centre_u - centre_u).norm() < 0.2 * outer.fit.ellipse.semi_major) {
+    centre_u = hole->centre_u;
+    var = hole->var;
+    d.perspective_corrected = true;
   } else if (opt.plane_normal_camera && opt.plane_normal_camera->allFinite() && opt.plane_normal_camera->norm() > 0.5) {
     // The circle's centre is the pole of the plane's line at infinity; its image is the pole of
     // the vanishing line l = K^-T n with respect to the image conic: c ~ C^-1 l.
@@ -913,8 +1081,13 @@ Fine refine(const Setup& s, const Candidate& c) {
   }
   d.centre_px = s.lens.distort(centre_u);
   for (std::size_t e : used) d.edges.push_back(fits[e]->fit.ellipse);
-  for (std::size_t e : used)
-    for (const auto& p : fits[e]->fit.inliers) d.edge_points_px.push_back(s.lens.distort(p));
+  if (hole && d.perspective_corrected) {
+    // The points the circle was fitted to (the wall side's merged edges are not among them).
+    for (const auto& p : hole->inliers) d.edge_points_px.push_back(s.lens.distort(p));
+  } else {
+    for (std::size_t e : used)
+      for (const auto& p : fits[e]->fit.inliers) d.edge_points_px.push_back(s.lens.distort(p));
+  }
   d.sigma_px = std::hypot((s.ring ? kSigmaScaleRing : kSigmaScaleHole) * std::sqrt(var), kSigmaFloorPx);
   // Quality: fraction of the profiles that gave an inlier edge, residual relative to 0.3 px,
   // and the edge strength relative to the minimum contrast's.

@@ -63,6 +63,11 @@ bool same_pixels(const cellalign::GreyImage& got, const cv::Mat& want) {
   return true;
 }
 
+// Trigger to frame for the tests that check what arrives, not how fast: generous, because under
+// a loaded CI machine (ctest -j2 beside a build) the fake camera process may wait for a core.
+// The timing itself is measured by bench_camera_link.
+constexpr auto kFrameTimeout = std::chrono::milliseconds(6000);
+
 // GEV 1.x block ids are 16-bit and skip 0: 65535 is followed by 1.
 bool id_follows(std::uint64_t prev, std::uint64_t next) {
   return next > prev || (prev >= 65000 && next < 1000);
@@ -115,7 +120,7 @@ TEST(AravisCamera, FakeCameraServesKnownFramesPixelExact) {
   std::int64_t prev_host = 0;
   for (int i = 0; i < 7; ++i) {
     const auto before = monotonic_ns();
-    const auto r = cam.capture(2000ms);
+    const auto r = cam.capture(kFrameTimeout);
     const auto after = monotonic_ns();
     ASSERT_EQ(r.status, CaptureStatus::ok) << i << ": " << r.reason;
     // Sequential order: trigger k serves file k mod 3.
@@ -150,7 +155,7 @@ TEST(AravisCamera, SelectsTheCameraBySerialNumberOrUserId) {
     AravisCamera cam(o);
     ASSERT_TRUE(cam.open()) << "selector '" << selector << "': " << cam.status().last_error;
     EXPECT_NE(cam.status().description.find("CATEST7"), std::string::npos) << cam.status().description;
-    const auto r = cam.capture(2000ms);
+    const auto r = cam.capture(kFrameTimeout);
     ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
     EXPECT_TRUE(same_pixels(r.frame.image, frames[0]));
     cam.close();
@@ -174,7 +179,7 @@ TEST(AravisCamera, Mono16FramesArrive16BitExact) {
   AravisCamera cam(o);
   ASSERT_TRUE(cam.open()) << cam.status().last_error;
   for (int i = 0; i < 4; ++i) {
-    const auto r = cam.capture(2000ms);
+    const auto r = cam.capture(kFrameTimeout);
     ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
     EXPECT_EQ(r.frame.image.bytes_per_pixel, 2);
     EXPECT_TRUE(same_pixels(r.frame.image, frames[static_cast<std::size_t>(i % 2)])) << "frame " << i;
@@ -194,7 +199,7 @@ TEST(AravisCamera, RequestOrderServesTheFrameAskedForOnStdin) {
     const auto ack = fake.read_line(2s);
     ASSERT_TRUE(ack.has_value());
     EXPECT_EQ(*ack, "frame " + std::to_string(n));
-    const auto r = cam.capture(2000ms);
+    const auto r = cam.capture(kFrameTimeout);
     ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
     EXPECT_TRUE(same_pixels(r.frame.image, frames[static_cast<std::size_t>(n)])) << "frame " << n;
   }
@@ -206,7 +211,7 @@ TEST(AravisCamera, RequestOrderServesTheFrameAskedForOnStdin) {
   EXPECT_EQ(fake.read_line(2s).value_or(""), "frame 2");
   // Standard input closed: the camera keeps serving the selected frame.
   fake.close_stdin();
-  const auto r = cam.capture(2000ms);
+  const auto r = cam.capture(kFrameTimeout);
   ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
   EXPECT_TRUE(same_pixels(r.frame.image, frames[2]));
 }
@@ -223,7 +228,7 @@ TEST(AravisCamera, RegionCutsFromTheServedImage) {
   o.expected_height = 240;
   AravisCamera cam(o);
   ASSERT_TRUE(cam.open()) << cam.status().last_error;
-  const auto r = cam.capture(2000ms);
+  const auto r = cam.capture(kFrameTimeout);
   ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
   EXPECT_TRUE(same_pixels(r.frame.image, frames[0](cv::Rect(16, 8, 320, 240)).clone()));
 }
@@ -303,7 +308,7 @@ TEST(AravisCamera, FramesThatDisagreeWithTheConfigurationAreWrongFormat) {
 
   AravisCamera cam(loopback_options());
   ASSERT_TRUE(cam.open()) << cam.status().last_error;
-  ASSERT_EQ(cam.capture(2000ms).status, CaptureStatus::ok);
+  ASSERT_EQ(cam.capture(kFrameTimeout).status, CaptureStatus::ok);
 
   auto inject = [&](const std::string& fault) {
     ASSERT_TRUE(fake.write_line("fault " + fault));
@@ -312,16 +317,16 @@ TEST(AravisCamera, FramesThatDisagreeWithTheConfigurationAreWrongFormat) {
     ASSERT_EQ(ack->rfind("fault", 0), 0u) << *ack;
   };
   inject("width 300");  // the leader now says 300 wide
-  auto r = cam.capture(2000ms);
+  auto r = cam.capture(kFrameTimeout);
   EXPECT_EQ(r.status, CaptureStatus::wrong_format) << r.reason;
   EXPECT_NE(r.reason.find("300 x 240"), std::string::npos) << r.reason;
   inject("width 320");
   inject("pixel-format 0x01080009");  // BayerRG8: same size, other format
-  r = cam.capture(2000ms);
+  r = cam.capture(kFrameTimeout);
   EXPECT_EQ(r.status, CaptureStatus::wrong_format) << r.reason;
   EXPECT_NE(r.reason.find("pixel format"), std::string::npos) << r.reason;
   inject("pixel-format 0x01080001");  // Mono8 again
-  r = cam.capture(2000ms);
+  r = cam.capture(kFrameTimeout);
   ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
   EXPECT_TRUE(same_pixels(r.frame.image, frames[0]));
   EXPECT_EQ(cam.status().frames_rejected, 2u);
@@ -354,7 +359,7 @@ TEST(AravisCamera, CameraKilledAndRestartedIsLostThenRecovers) {
 
   AravisCamera cam(loopback_options());
   ASSERT_TRUE(cam.open()) << cam.status().last_error;
-  ASSERT_EQ(cam.capture(2000ms).status, CaptureStatus::ok);
+  ASSERT_EQ(cam.capture(kFrameTimeout).status, CaptureStatus::ok);
 
   fake->kill_hard();
   // Captures fail (timeouts, then link_lost) and the state goes to lost; nothing throws.
@@ -376,7 +381,7 @@ TEST(AravisCamera, CameraKilledAndRestartedIsLostThenRecovers) {
       << to_string(cam.status().state) << ": " << cam.status().last_error;
   EXPECT_GE(cam.status().reconnects, 1u);
   // The restarted camera starts its sequence again at file 0.
-  const auto r = cam.capture(2000ms);
+  const auto r = cam.capture(kFrameTimeout);
   ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
   EXPECT_TRUE(same_pixels(r.frame.image, frames[0]));
 }
@@ -392,7 +397,7 @@ TEST(AravisCamera, AbsentCameraComesUpWhenItAppears) {
 
   if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
   ASSERT_TRUE(t::wait_until([&] { return cam.status().state == LinkState::up; }, 30s)) << cam.status().last_error;
-  const auto r = cam.capture(2000ms);
+  const auto r = cam.capture(kFrameTimeout);
   ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
   EXPECT_TRUE(same_pixels(r.frame.image, frames[0]));
 }
@@ -413,7 +418,7 @@ TEST(AravisCamera, AravisOwnFakeCameraAsIndependentPeer) {
   EXPECT_NE(cam.status().description.find("GV01"), std::string::npos) << cam.status().description;
   std::uint64_t prev = 0;
   for (int i = 0; i < 3; ++i) {
-    const auto r = cam.capture(2000ms);
+    const auto r = cam.capture(kFrameTimeout);
     ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
     const auto& img = r.frame.image;
     ASSERT_GT(img.width, 0);

@@ -2,7 +2,10 @@
 // (adaptive threshold + contour + cv::fitEllipse; cv::SimpleBlobDetector) on the same rendered
 // frames, false detections on frames with distractors only, and the median time per full frame.
 //
-// Usage: bench_detection [frames_per_bin=8] [distractor_frames=100] [timing_repeats=1]
+// Usage: bench_detection [--per-bin N=8] [--distractors N=100] [--repeats N=1] [--normal-error-deg D=2]
+//                        [--kinds ring,hole] [--verbose (one line per frame)]
+// Holes get the plane normal rotated by exactly D degrees about a random axis (the daemon knows
+// it from the robot pose and a first solve, to about that).
 #include "cellalign/detection.hpp"
 #include "cellalign/render.hpp"
 #include "cellalign/render_scenes.hpp"
@@ -118,10 +121,27 @@ double now_ms() {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const int per_bin = argc > 1 ? std::max(1, std::atoi(argv[1])) : 8;
-  const int distractor_frames = argc > 2 ? std::max(0, std::atoi(argv[2])) : 100;
-  // Timing repeats per frame (the fastest of them counts: the others include cache warm-up).
-  const int repeats = argc > 3 ? std::max(1, std::atoi(argv[3])) : 1;
+  int per_bin = 8, distractor_frames = 100, repeats = 1;
+  double normal_error_deg = 2.0;
+  bool rings = true, holes = true, verbose = false;
+  for (int i = 1; i < argc; ++i) {
+    const std::string a = argv[i];
+    const bool has = i + 1 < argc;
+    if (a == "--per-bin" && has) per_bin = std::max(1, std::atoi(argv[++i]));
+    else if (a == "--distractors" && has) distractor_frames = std::max(0, std::atoi(argv[++i]));
+    else if (a == "--repeats" && has) repeats = std::max(1, std::atoi(argv[++i]));
+    else if (a == "--normal-error-deg" && has) normal_error_deg = std::atof(argv[++i]);
+    else if (a == "--verbose") verbose = true;
+    else if (a == "--kinds" && has) {
+      const std::string k = argv[++i];
+      rings = k.find("ring") != std::string::npos;
+      holes = k.find("hole") != std::string::npos;
+    } else {
+      std::fprintf(stderr, "usage: bench_detection [--per-bin N=8] [--distractors N=100] [--repeats N=1] "
+                           "[--normal-error-deg D=2] [--kinds ring,hole] [--verbose]\n");
+      return 2;
+    }
+  }
   std::mt19937_64 rng(42);
   std::uniform_real_distribution<double> U(0, 1);
   std::vector<double> times;
@@ -130,6 +150,7 @@ int main(int argc, char** argv) {
   std::printf("%-5s %-8s | %-23s | %-23s | %-23s | %-23s\n", "kind", "tilt", "ours", "ours, no correction",
               "contour + fitEllipse", "SimpleBlobDetector");
   for (int kind = 0; kind < 2; ++kind) {
+    if ((kind == 0 && !rings) || (kind == 1 && !holes)) continue;
     for (int bin = 0; bin < 3; ++bin) {
       Acc ours, raw, cont, base;
       for (int i = 0; i < per_bin; ++i) {
@@ -144,7 +165,12 @@ int main(int argc, char** argv) {
         DetectionOptions o;
         o.camera = scene.camera;
         o.target = scene.target;
-        if (kind == 1) o.plane_normal_camera = plane_normal_in_camera(scene);
+        if (kind == 1) {
+          // The true normal, tilted by normal_error_deg about a random axis perpendicular to it.
+          const Eigen::Vector3d n = plane_normal_in_camera(scene);
+          Eigen::Vector3d axis = n.cross(Eigen::Vector3d(U(rng) - 0.5, U(rng) - 0.5, U(rng) - 0.5)).normalized();
+          o.plane_normal_camera = Eigen::AngleAxisd(normal_error_deg * 3.14159265358979 / 180, axis) * n;
+        }
         DetectionReport r;
         double best = 1e30;
         for (int k = 0; k < repeats; ++k) {
@@ -154,6 +180,10 @@ int main(int argc, char** argv) {
         }
         times.push_back(best);
         if (r.ok()) ours.add((r.targets[0].centre_px - f.true_centre_px).norm()); else ++ours.missed;
+        if (verbose && r.ok())
+          std::printf("  %s tilt %.1f at %.0f,%.0f blur %.2f noise %.1f: error %.4f px, sigma %.4f px, %zu edge points\n", kind == 0 ? "ring" : "hole", tilt, c.x(), c.y(),
+                      scene.blur_sigma_px, scene.noise_grey, (r.targets[0].centre_px - f.true_centre_px).norm(), r.targets[0].sigma_px,
+                      r.targets[0].edge_points_px.size());
         o.plane_normal_camera.reset();
         if (kind == 0) o.target.edge_radii_mm = {o.target.edge_radii_mm[0]};  // one edge: no ring correction
         const DetectionReport r0 = detect_target(f.image.view(), o);

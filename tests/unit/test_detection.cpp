@@ -249,10 +249,12 @@ TEST(Detection, HoleAccuracyWithPlaneNormal) {
   }
   std::printf("HOLE (normal within 2 deg): RMS %.4f px, max %.4f px; uncorrected RMS %.4f px, max %.4f; per-axis RMS / mean sigma = %.2f\n",
               st.rms(), st.max, uncorrected.rms(), uncorrected.max, st.rms_axis() / st.mean_sigma());
-  // Achieved: about 0.17 px RMS, 0.58 px max. Far from the 0.04 px: where the visible
-  // bore wall is about as narrow as the blur (near fronto-parallel views off the optical axis),
-  // its inner edge merges with the surface edge and pulls the fitted edge inwards on one side.
-  // Tilted by 10 degrees or more with moderate blur the error is 0.005..0.05 px.
+  // Achieved (3-D circle fit with one-sided trimming): 0.168 px RMS, 0.57 px max; median 0.022 px.
+  // Far from the 0.04 px RMS because of three near-frontal or heavily blurred frames:
+  // where the visible bore wall is about as narrow as the blur (near fronto-parallel views, also
+  // on the optical axis, where the bottom edge lies about 1 px inside the surface edge all round)
+  // the two edges merge and pull the edge inwards over half the contour, which a circle of free
+  // depth absorbs as a shift. Elsewhere the error is 0.006..0.05 px.
   EXPECT_LE(st.rms(), 0.25);
   EXPECT_LE(st.max, 0.7);
 }
