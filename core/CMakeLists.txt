@@ -6,7 +6,7 @@ add_library(cellalign::core ALIAS cellalign_core)
 target_include_directories(cellalign_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(cellalign_core
   PUBLIC Eigen3::Eigen nlohmann_json::nlohmann_json
-  PRIVATE Ceres::ceres opencv_core opencv_imgproc opencv_calib3d cellalign_warnings)
+  PRIVATE Ceres::ceres opencv_core opencv_imgproc opencv_calib3d opencv_features2d cellalign_warnings)
 set_target_properties(cellalign_core PROPERTIES POSITION_INDEPENDENT_CODE ON)
 
 # The simulated cell (ground truth for tests, benchmarks and the demo). Pure computation too.

@@ -21,11 +21,16 @@ Eigen::Vector3d ray_of(const CameraModel& c, double u, double v) {
   return {r.normalized.x(), r.normalized.y(), 1.0};
 }
 
+// Index of corner (i, j) in a row-major grid of (w + 1) corners per row, in size_t throughout.
+std::size_t grid_index(int i, int j, int w) noexcept {
+  return static_cast<std::size_t>(j) * (static_cast<std::size_t>(w) + 1) + static_cast<std::size_t>(i);
+}
+
 // Rays at pixel corners (u - 0.5, v - 0.5) over [u0, u1] x [v0, v1] (inclusive pixel range).
 struct CornerRays {
   int u0 = 0, v0 = 0, w = 0, h = 0;  // corners: (w + 1) x (h + 1)
   std::vector<Eigen::Vector3d> d;
-  const Eigen::Vector3d& at(int i, int j) const { return d[static_cast<std::size_t>(j * (w + 1) + i)]; }
+  const Eigen::Vector3d& at(int i, int j) const { return d[grid_index(i, j, w)]; }
 };
 
 CornerRays corner_rays(const CameraModel& c, int u0, int v0, int u1, int v1) {
@@ -34,9 +39,9 @@ CornerRays corner_rays(const CameraModel& c, int u0, int v0, int u1, int v1) {
   r.v0 = v0;
   r.w = u1 - u0 + 1;
   r.h = v1 - v0 + 1;
-  r.d.resize(static_cast<std::size_t>((r.w + 1) * (r.h + 1)));
+  r.d.resize(static_cast<std::size_t>(r.w + 1) * static_cast<std::size_t>(r.h + 1));
   for (int j = 0; j <= r.h; ++j)
-    for (int i = 0; i <= r.w; ++i) r.d[static_cast<std::size_t>(j * (r.w + 1) + i)] = ray_of(c, u0 + i - 0.5, v0 + j - 0.5);
+    for (int i = 0; i <= r.w; ++i) r.d[grid_index(i, j, r.w)] = ray_of(c, u0 + i - 0.5, v0 + j - 0.5);
   return r;
 }
 
@@ -134,10 +139,10 @@ RenderedBoard render_board(const BoardRenderScene& s) {
   for (int v = 0; v < H; ++v) {
     auto* row = img.ptr<float>(v);
     for (int u = 0; u < W; ++u) {
-      const Eigen::Vector2d& a = bc[static_cast<std::size_t>(v * (W + 1) + u)];
-      const Eigen::Vector2d& bq = bc[static_cast<std::size_t>(v * (W + 1) + u + 1)];
-      const Eigen::Vector2d& cq = bc[static_cast<std::size_t>((v + 1) * (W + 1) + u)];
-      const Eigen::Vector2d& dq = bc[static_cast<std::size_t>((v + 1) * (W + 1) + u + 1)];
+      const Eigen::Vector2d& a = bc[grid_index(u, v, W)];
+      const Eigen::Vector2d& bq = bc[grid_index(u + 1, v, W)];
+      const Eigen::Vector2d& cq = bc[grid_index(u, v + 1, W)];
+      const Eigen::Vector2d& dq = bc[grid_index(u + 1, v + 1, W)];
       if (!(a.allFinite() && bq.allFinite() && cq.allFinite() && dq.allFinite())) {
         row[u] = static_cast<float>(s.background_grey);
         continue;
@@ -219,10 +224,10 @@ RenderedPlate render_plate(const PlateRenderScene& s) {
       auto* row = img.ptr<float>(v);
       for (int u = u0; u <= u1; ++u) {
         const int i = u - u0, j = v - v0;
-        const Eigen::Vector2d& a = q[static_cast<std::size_t>(j * (rays.w + 1) + i)];
-        const Eigen::Vector2d& b = q[static_cast<std::size_t>(j * (rays.w + 1) + i + 1)];
-        const Eigen::Vector2d& cq = q[static_cast<std::size_t>((j + 1) * (rays.w + 1) + i)];
-        const Eigen::Vector2d& d = q[static_cast<std::size_t>((j + 1) * (rays.w + 1) + i + 1)];
+        const Eigen::Vector2d& a = q[grid_index(i, j, rays.w)];
+        const Eigen::Vector2d& b = q[grid_index(i + 1, j, rays.w)];
+        const Eigen::Vector2d& cq = q[grid_index(i, j + 1, rays.w)];
+        const Eigen::Vector2d& d = q[grid_index(i + 1, j + 1, rays.w)];
         if (!(a.allFinite() && b.allFinite() && cq.allFinite() && d.allFinite())) continue;
         int inside = 0;
         for (int jj = 0; jj < ss; ++jj) {

@@ -6,6 +6,7 @@
 #include <ceres/ceres.h>
 #include <ceres/rotation.h>
 #include <opencv2/calib3d.hpp>
+#include <opencv2/features2d.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -111,8 +112,17 @@ BoardDetection detect_board(const ImageView& image, const BoardModel& board) noe
                          cv::TermCriteria(cv::TermCriteria::EPS + cv::TermCriteria::COUNT, 50, 1e-4));
       }
     } else {
-      found = cv::findCirclesGrid(grey, size, pts,
-                                  board.kind == BoardKind::circles ? cv::CALIB_CB_SYMMETRIC_GRID : cv::CALIB_CB_ASYMMETRIC_GRID);
+      // OpenCV's default blob detector accepts 25 to 5000 px^2: circles of a board filling the
+      // view (radius > 40 px) would not be found. Any area up to the image's share per circle.
+      cv::SimpleBlobDetector::Params blobs;
+      blobs.minArea = 25;
+      blobs.maxArea = static_cast<float>(static_cast<double>(grey.total()) / (static_cast<double>(board.cols) * static_cast<double>(board.rows)));
+      blobs.maxArea = std::max(blobs.maxArea, 5000.0F);
+      const cv::Ptr<cv::SimpleBlobDetector> detector = cv::SimpleBlobDetector::create(blobs);
+      const int grid = board.kind == BoardKind::circles ? cv::CALIB_CB_SYMMETRIC_GRID : cv::CALIB_CB_ASYMMETRIC_GRID;
+      found = cv::findCirclesGrid(grey, size, pts, grid, detector);
+      // The graph-based grid search misses small grids (4 x 3) that the clustering one finds.
+      if (!found) found = cv::findCirclesGrid(grey, size, pts, grid | cv::CALIB_CB_CLUSTERING, detector);
     }
     if (!found || pts.size() != static_cast<std::size_t>(board.cols) * static_cast<std::size_t>(board.rows)) {
       d.reason = std::string("no ") + to_string(board.kind) + " " + std::to_string(board.cols) + "x" +

@@ -163,6 +163,33 @@ TEST(CalibrationIntrinsics, RecoversCameraFromRenderedCircleGrids) {
   }
 }
 
+// A circle grid filling the view: circles of about 50 px radius (beyond OpenCV's default blob
+// area limit of 5000 px^2) are found, each centre within 1.5 px of the truth. Not closer: these
+// are blob centroids of circles 100 px across reaching the image corners under k1 = -0.28, where
+// the lens bends the disc and its centroid is not the image of the centre (measured 0.66-0.89 px).
+TEST(CalibrationIntrinsics, LargeCirclesOfABoardFillingTheViewAreFound) {
+  const CameraModel cam = small_camera();
+  const BoardModel board{BoardKind::circles, 4, 3, 40.0};
+  BoardRenderScene scene;
+  scene.camera = cam;
+  scene.board = board;
+  scene.camera_from_board = board_pose(board, {0, 0, 195}, 4, -3, 0);
+  scene.margin_mm = 25;
+  const RenderedBoard rendered = render_board(scene);
+  const BoardDetection d = detect_board(rendered.image.view(), board);
+  ASSERT_TRUE(d.found) << d.reason;
+  ASSERT_EQ(d.points_px.size(), rendered.true_points_px.size());
+  const double radius_px = cam.fx * scene.circle_radius_fraction * board.pitch_mm / 195.0;
+  EXPECT_GT(radius_px, 45.0);
+  // A symmetric grid maps onto itself under a half turn, so the finder's order may start at
+  // either end (harmless for intrinsics: each view has its own board pose): compared as sets.
+  for (std::size_t i = 0; i < d.points_px.size(); ++i) {
+    double nearest = 1e9;
+    for (const auto& t : rendered.true_points_px) nearest = std::min(nearest, (d.points_px[i] - t).norm());
+    EXPECT_LT(nearest, 1.5) << "circle " << i;
+  }
+}
+
 // Exact projections plus Gaussian noise: the estimator itself, with k3 and skew free.
 std::vector<IntrinsicsView> synthetic_views(const CameraModel& cam, const BoardModel& board, double sigma, std::uint64_t seed) {
   std::mt19937_64 rng(seed);
