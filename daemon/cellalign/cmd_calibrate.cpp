@@ -111,7 +111,9 @@ CameraModel read_camera(const std::string& file) {
   try {
     return parse_camera_document(parse_json_text(read_file_bounded(file)));
   } catch (const std::exception& e) {
-    throw std::runtime_error(file + ": " + e.what());
+    // The file reader names the file already; the parsers do not.
+    const std::string what = e.what();
+    throw std::runtime_error(what.rfind(file + ":", 0) == 0 ? what : file + ": " + what);
   }
 }
 
