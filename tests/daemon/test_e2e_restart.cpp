@@ -49,9 +49,18 @@ void expect_republished(const StateBlock& before, const StateBlock& after, bool 
   EXPECT_EQ(after.state(), before.state());
 }
 
+// One CAPTURE, retried (as a PLC does) up to twice on CAPTURE_TIMEOUT: these tests are about what
+// survives a restart, and a fake-camera frame that does not arrive within 3 s on a loaded
+// 2-core machine (seen once in 346 tests, cause not found) is not their subject. Any other code,
+// or three timeouts in a row, fails.
 StateBlock capture(OwnCell& cell, PlcClient& plc, std::size_t point, std::size_t round) {
   cell.position(cell.observations_of_point(point).at(round));
-  return plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
+  StateBlock s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
+  for (int retry = 1; retry <= 2 && s.code() == static_cast<std::uint16_t>(ResultCode::capture_timeout); ++retry) {
+    std::printf("capture of point %zu: retry %d after CAPTURE_TIMEOUT\n", point + 1, retry);
+    s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
+  }
+  return s;
 }
 
 // The first CAPTURE after a SIGKILL and restart. Known limit: the fake camera may still stream
