@@ -838,6 +838,40 @@ double sampson_px(const Eigen::Matrix3d& Qu, const Eigen::Vector2d& u) {
   return gn > 0 ? uh.dot(g) / gn : 0.0;
 }
 
+// Gauss-Newton normal equations of the Sampson residuals of the points in use for circle centre
+// C (numeric Jacobian, forward differences: three unknowns, a few hundred points).
+struct CircleNormalEquations {
+  Eigen::Matrix3d N = Eigen::Matrix3d::Zero();
+  Eigen::Vector3d g = Eigen::Vector3d::Zero();  // J^T r
+  double ss = 0;                                // sum of r^2
+  std::size_t m = 0;                            // points in use
+};
+
+CircleNormalEquations circle_normal_equations(const std::vector<Eigen::Vector2d>& pts, const std::vector<char>& use,
+                                              const Eigen::Vector3d& C, const Eigen::Vector3d& n, double R,
+                                              const Eigen::Matrix3d& Kinv) {
+  CircleNormalEquations e;
+  const Eigen::Matrix3d Q0 = circle_conic_px(C, n, R, Kinv);
+  std::array<Eigen::Matrix3d, 3> Qp;
+  const double h = 1e-5 * C.norm();
+  for (int k = 0; k < 3; ++k) {
+    Eigen::Vector3d Cp = C;
+    Cp(k) += h;
+    Qp[static_cast<std::size_t>(k)] = circle_conic_px(Cp, n, R, Kinv);
+  }
+  for (std::size_t i = 0; i < pts.size(); ++i) {
+    if (!use[i]) continue;
+    const double r0 = sampson_px(Q0, pts[i]);
+    Eigen::Vector3d J;
+    for (int k = 0; k < 3; ++k) J(k) = (sampson_px(Qp[static_cast<std::size_t>(k)], pts[i]) - r0) / h;
+    e.N += J * J.transpose();
+    e.g += J * r0;
+    e.ss += r0 * r0;
+    ++e.m;
+  }
+  return e;
+}
+
 std::optional<HoleFit> fit_hole_with_normal(const std::vector<Eigen::Vector2d>& pts, const Lens& lens, Eigen::Vector3d n,
                                             double R, const Eigen::Vector2d& centre0, double semi_major) {
   if (pts.size() < 12 || !(semi_major > 0)) return std::nullopt;
@@ -869,26 +903,11 @@ std::optional<HoleFit> fit_hole_with_normal(const std::vector<Eigen::Vector2d>& 
       kept += ok ? 1 : 0;
     }
     if (kept < 12) return std::nullopt;
-    // Gauss-Newton on C (numeric Jacobian: three unknowns, a few hundred points).
+    // Gauss-Newton on C.
     for (int it = 0; it < 8; ++it) {
-      Eigen::Matrix3d N = Eigen::Matrix3d::Zero();
-      Eigen::Vector3d g = Eigen::Vector3d::Zero();
-      const Eigen::Matrix3d Q0 = circle_conic_px(out.C, n, R, lens.Kinv);
-      std::array<Eigen::Matrix3d, 3> Qp;
-      const double h = 1e-5 * out.C.norm();
-      for (int k = 0; k < 3; ++k) {
-        Eigen::Vector3d Cp = out.C;
-        Cp(k) += h;
-        Qp[static_cast<std::size_t>(k)] = circle_conic_px(Cp, n, R, lens.Kinv);
-      }
-      for (std::size_t i = 0; i < pts.size(); ++i) {
-        if (!use[i]) continue;
-        const double r0 = sampson_px(Q0, pts[i]);
-        Eigen::Vector3d J;
-        for (int k = 0; k < 3; ++k) J(k) = (sampson_px(Qp[static_cast<std::size_t>(k)], pts[i]) - r0) / h;
-        N += J * J.transpose();
-        g += J * r0;
-      }
+      CircleNormalEquations e = circle_normal_equations(pts, use, out.C, n, R, lens.Kinv);
+      Eigen::Matrix3d& N = e.N;
+      const Eigen::Vector3d& g = e.g;
       N.diagonal() *= 1.0 + 1e-9;
       const Eigen::Vector3d d = N.ldlt().solve(-g);
       if (!d.allFinite()) return std::nullopt;
@@ -905,28 +924,12 @@ std::optional<HoleFit> fit_hole_with_normal(const std::vector<Eigen::Vector2d>& 
   }
   if (!(out.C.z() > 0) || !out.C.allFinite()) return std::nullopt;
   // Covariance of C from the last normal equations, propagated to the image of the centre.
-  const Eigen::Matrix3d Qf = circle_conic_px(out.C, n, R, lens.Kinv);
+  const CircleNormalEquations final_eq = circle_normal_equations(pts, use, out.C, n, R, lens.Kinv);
+  for (std::size_t i = 0; i < pts.size(); ++i)
+    if (use[i]) out.inliers.push_back(pts[i]);
+  const Eigen::Matrix3d& N = final_eq.N;
   const double h = 1e-5 * out.C.norm();
-  Eigen::Matrix3d N = Eigen::Matrix3d::Zero();
-  double ss = 0;
-  std::size_t m = 0;
-  std::array<Eigen::Matrix3d, 3> Qp;
-  for (int k = 0; k < 3; ++k) {
-    Eigen::Vector3d Cp = out.C;
-    Cp(k) += h;
-    Qp[static_cast<std::size_t>(k)] = circle_conic_px(Cp, n, R, lens.Kinv);
-  }
-  for (std::size_t i = 0; i < pts.size(); ++i) {
-    if (!use[i]) continue;
-    const double r0 = sampson_px(Qf, pts[i]);
-    Eigen::Vector3d J;
-    for (int k = 0; k < 3; ++k) J(k) = (sampson_px(Qp[static_cast<std::size_t>(k)], pts[i]) - r0) / h;
-    N += J * J.transpose();
-    ss += r0 * r0;
-    ++m;
-    out.inliers.push_back(pts[i]);
-  }
-  out.rms = std::sqrt(ss / static_cast<double>(m));
+  out.rms = std::sqrt(final_eq.ss / static_cast<double>(final_eq.m));
   const Eigen::Matrix3d cov = std::max(out.rms * out.rms, 0.02 * 0.02) * N.inverse();
   const Eigen::Vector3d kc = lens.K * out.C;
   out.centre_u = kc.hnormalized();
