@@ -1,5 +1,6 @@
 // Boards, camera intrinsics, the plate and poses files, the output blocks.
 #include "cellalign/calibration.hpp"
+#include "calibration_guard.hpp"
 
 #include "cellalign/target_json.hpp"
 
@@ -479,21 +480,8 @@ static IntrinsicsReport calibrate_camera_intrinsics_unguarded(std::span<const In
 }
 
 IntrinsicsReport calibrate_camera_intrinsics(std::span<const IntrinsicsView> views, const IntrinsicsOptions& o) noexcept {
-  // noexcept for the callers (the CLI, the daemon): an exception from OpenCV or the allocator
-  // becomes a refusal that says so, never std::terminate.
-  const auto failed = [](const std::string& why) {
-    IntrinsicsReport r;
-    r.status = CalibrationStatus::failed;
-    r.reason = "internal error: " + why;
-    return r;
-  };
-  try {
-    return calibrate_camera_intrinsics_unguarded(views, o);
-  } catch (const std::exception& e) {
-    return failed(e.what());
-  } catch (...) {
-    return failed("unknown exception");
-  }
+  return detail::run_calibration_guarded<IntrinsicsReport>([&] { return calibrate_camera_intrinsics_unguarded(views, o); },
+                                                 [](IntrinsicsReport& r) -> auto& { return r; });
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 // Hand-eye calibration: from a hole plate on the flange (the paper's method) and AX = XB.
 #include "cellalign/calibration.hpp"
+#include "calibration_guard.hpp"
 
 #include <ceres/ceres.h>
 #include <ceres/rotation.h>
@@ -292,21 +293,8 @@ static HandEyeReport calibrate_hand_eye_from_plate_matched_unguarded(std::span<c
 
 HandEyeReport calibrate_hand_eye_from_plate_matched(std::span<const std::vector<std::optional<Eigen::Vector2d>>> pixels,
                                                     const HandEyePlateOptions& o) noexcept {
-  // noexcept for the callers (the CLI, the daemon): an exception from OpenCV or the allocator
-  // becomes a refusal that says so, never std::terminate.
-  const auto failed = [](const std::string& why) {
-    HandEyeReport r;
-    r.status = CalibrationStatus::failed;
-    r.reason = "internal error: " + why;
-    return r;
-  };
-  try {
-    return calibrate_hand_eye_from_plate_matched_unguarded(pixels, o);
-  } catch (const std::exception& e) {
-    return failed(e.what());
-  } catch (...) {
-    return failed("unknown exception");
-  }
+  return detail::run_calibration_guarded<HandEyeReport>([&] { return calibrate_hand_eye_from_plate_matched_unguarded(pixels, o); },
+                                                 [](HandEyeReport& r) -> auto& { return r; });
 }
 
 namespace {
@@ -567,21 +555,8 @@ static HandEyeReport calibrate_hand_eye_from_plate_unguarded(std::span<const std
 
 HandEyeReport calibrate_hand_eye_from_plate(std::span<const std::vector<Eigen::Vector2d>> detections,
                                             const HandEyePlateOptions& o) noexcept {
-  // noexcept for the callers (the CLI, the daemon): an exception from OpenCV or the allocator
-  // becomes a refusal that says so, never std::terminate.
-  const auto failed = [](const std::string& why) {
-    HandEyeReport r;
-    r.status = CalibrationStatus::failed;
-    r.reason = "internal error: " + why;
-    return r;
-  };
-  try {
-    return calibrate_hand_eye_from_plate_unguarded(detections, o);
-  } catch (const std::exception& e) {
-    return failed(e.what());
-  } catch (...) {
-    return failed("unknown exception");
-  }
+  return detail::run_calibration_guarded<HandEyeReport>([&] { return calibrate_hand_eye_from_plate_unguarded(detections, o); },
+                                                 [](HandEyeReport& r) -> auto& { return r; });
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -867,21 +842,8 @@ static HandEyeAxXbReport calibrate_hand_eye_ax_xb_unguarded(std::span<const Hand
 }
 
 HandEyeAxXbReport calibrate_hand_eye_ax_xb(std::span<const HandEyeStation> stations, const HandEyeAxXbOptions& o) noexcept {
-  // noexcept for the callers (the CLI, the daemon): an exception from OpenCV or the allocator
-  // becomes a refusal that says so, never std::terminate.
-  const auto failed = [](const std::string& why) {
-    HandEyeAxXbReport r;
-    r.hand_eye.status = CalibrationStatus::failed;
-    r.hand_eye.reason = "internal error: " + why;
-    return r;
-  };
-  try {
-    return calibrate_hand_eye_ax_xb_unguarded(stations, o);
-  } catch (const std::exception& e) {
-    return failed(e.what());
-  } catch (...) {
-    return failed("unknown exception");
-  }
+  return detail::run_calibration_guarded<HandEyeAxXbReport>([&] { return calibrate_hand_eye_ax_xb_unguarded(stations, o); },
+                                                 [](HandEyeAxXbReport& r) -> auto& { return r.hand_eye; });
 }
 
 }  // namespace cellalign
