@@ -21,7 +21,7 @@ AravisCameraOptions aravis_options(const DaemonConfig& c) {
   const std::string p = "camera_link";
   r.check_keys(b, p, {"driver", "frame_timeout_ms", "camera", "pixel_format", "exposure_us", "gain_db", "region",
                       "packet_size", "stream_buffers", "reconnect_backoff_min_ms", "reconnect_backoff_max_ms",
-                      "expected_width", "expected_height", "replay"});
+                      "expected_width", "expected_height", "retrigger_after_ms", "max_retriggers", "replay"});
   AravisCameraOptions o;
   o.camera = r.text(b, p, "camera", "");
   o.pixel_format = r.text(b, p, "pixel_format", "Mono8", {"Mono8", "Mono12", "Mono16"});
@@ -41,6 +41,8 @@ AravisCameraOptions aravis_options(const DaemonConfig& c) {
   o.stream_buffers = r.integer(b, p, "stream_buffers", 4, 2, 64);
   o.reconnect_backoff_min = std::chrono::milliseconds(r.integer(b, p, "reconnect_backoff_min_ms", 200, 10, 60000));
   o.reconnect_backoff_max = std::chrono::milliseconds(r.integer(b, p, "reconnect_backoff_max_ms", 5000, 10, 600000));
+  o.retrigger_after = std::chrono::milliseconds(r.integer(b, p, "retrigger_after_ms", 1000, 0, 60000));
+  o.max_retriggers = r.integer(b, p, "max_retriggers", 2, 0, 10);
   // The frames must match the camera model the solver uses.
   o.expected_width = r.integer(b, p, "expected_width", c.cell.camera.width, 1, 65535);
   o.expected_height = r.integer(b, p, "expected_height", c.cell.camera.height, 1, 65535);

@@ -17,6 +17,12 @@ add_executable(test_frame_order ${CMAKE_CURRENT_SOURCE_DIR}/test_frame_order.cpp
 target_link_libraries(test_frame_order PRIVATE cellalign_aravis GTest::gtest GTest::gtest_main cellalign_warnings)
 gtest_discover_tests(test_frame_order DISCOVERY_TIMEOUT 60)
 
+# Stream-thread readiness through /proc (no camera needed).
+add_executable(test_thread_probe ${CMAKE_CURRENT_SOURCE_DIR}/test_thread_probe.cpp)
+target_link_libraries(test_thread_probe PRIVATE cellalign_aravis GTest::gtest GTest::gtest_main Threads::Threads
+  cellalign_warnings)
+gtest_discover_tests(test_thread_probe DISCOVERY_TIMEOUT 60)
+
 # The fake camera through plain libaravis: it honours TriggerMode.
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(ARAVIS REQUIRED IMPORTED_TARGET aravis-0.8)

@@ -216,6 +216,49 @@ TEST(AravisCamera, RequestOrderServesTheFrameAskedForOnStdin) {
   EXPECT_TRUE(same_pixels(r.frame.image, frames[2]));
 }
 
+// A frame lost whole (every packet dropped: as when a camera sends before the client's stream
+// can receive, or ignores a trigger while busy): nothing at all answers the trigger, so the
+// driver triggers again after retrigger_after, and the frame of the second trigger is taken.
+TEST(AravisCamera, AFrameLostWholeIsTriggeredAgain) {
+  t::TempDir dir("aravis-retrigger");
+  const auto frames = t::write_frames(dir.path(), 3, 256, 128, 8);
+  t::ChildProcess fake;
+  if (const auto why = start_fake(fake, dir.path(), {"--order", "request"}); !why.empty()) GTEST_SKIP() << why;
+
+  auto o = loopback_options();
+  o.retrigger_after = 300ms;
+  o.max_retriggers = 2;
+  AravisCamera cam(o);
+  ASSERT_TRUE(cam.open()) << cam.status().last_error;
+  EXPECT_EQ(cam.status().description.find("readiness not confirmed"), std::string::npos) << cam.status().description;
+  ASSERT_TRUE(fake.write_line("frame 1"));
+  ASSERT_EQ(fake.read_line(2s).value_or(""), "frame 1");
+  ASSERT_TRUE(fake.write_line("fault lose-next 1"));
+  ASSERT_EQ(fake.read_line(2s).value_or(""), "fault lose-next 1");
+  const auto r = cam.capture(kFrameTimeout);
+  ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
+  EXPECT_TRUE(same_pixels(r.frame.image, frames[1]));
+  EXPECT_EQ(cam.status().retriggers, 1u);
+  EXPECT_EQ(cam.status().timeouts, 0u);
+
+  // Two frames lost and no re-trigger allowed: a timeout whose reason says nothing arrived.
+  cam.close();
+  auto so = loopback_options();
+  so.max_retriggers = 0;
+  AravisCamera strict(so);
+  ASSERT_TRUE(strict.open()) << strict.status().last_error;
+  ASSERT_TRUE(fake.write_line("fault lose-next 1"));
+  ASSERT_EQ(fake.read_line(2s).value_or(""), "fault lose-next 1");
+  const auto lost = strict.capture(1500ms);
+  EXPECT_EQ(lost.status, CaptureStatus::timeout);
+  EXPECT_NE(lost.reason.find("0 re-triggers; meanwhile the stream received 0 packets"), std::string::npos) << lost.reason;
+  EXPECT_EQ(strict.status().retriggers, 0u);
+  // The loss was one frame: the next capture is whole.
+  const auto next = strict.capture(kFrameTimeout);
+  ASSERT_EQ(next.status, CaptureStatus::ok) << next.reason;
+  EXPECT_TRUE(same_pixels(next.frame.image, frames[1]));
+}
+
 TEST(AravisCamera, RegionCutsFromTheServedImage) {
   t::TempDir dir("aravis-region");
   const auto frames = t::write_frames(dir.path(), 1, 640, 480, 8);

@@ -18,7 +18,9 @@
 // input closes the camera keeps serving, unless --exit-on-eof is given.
 // Fault injection for tests: `fault width N`, `fault height N`, `fault pixel-format 0xHEX`
 // rewrite the device's register behind the client's back, so the frames' GVSP leader no longer
-// matches what the client configured (acknowledged with `fault <what> <value>`).
+// matches what the client configured (acknowledged with `fault <what> <value>`);
+// `fault lose-next N` drops every packet of the next N frames sent (a frame lost whole, as when
+// a camera sends before the client can receive; in request order the frame stays selected).
 //
 // Standard output: `ready <address>` once the camera listens (flushed), then the
 // acknowledgements. Exit codes: 0 after SIGTERM/SIGINT/quit/EOF, 2 bad arguments or images,
@@ -90,6 +92,10 @@ struct Options {
 
 struct Server {
   ArvFakeCamera* fake = nullptr;  // for fault injection (register writes behind the client's back)
+  ArvGvFakeCamera* gv = nullptr;  // its GigE side: the packet loss ratio is a property of it
+  double drop_ratio = 0.0;        // --drop-ratio, restored after lost frames
+  std::atomic<int> lose_next{0};  // `fault lose-next N`: frames still to lose whole
+  bool losing = false;            // fill thread only: the frame being sent is lost
   std::vector<Image> frames;
   std::atomic<std::size_t> selected{0};  // request: served frame; sequential: next frame
   bool request_order = false;
@@ -233,6 +239,15 @@ void fill_frame(ArvBuffer* buffer, void* user, guint32 /*exposure_us*/, guint32 
   } else {
     index = srv->selected.fetch_add(1);
   }
+  // `fault lose-next`: every packet of this frame is dropped (the ratio is read per packet by
+  // the sending code that runs right after this callback, on this same thread).
+  int lose = srv->lose_next.load();
+  while (lose > 0 && !srv->lose_next.compare_exchange_weak(lose, lose - 1)) {
+  }
+  if (lose > 0 || srv->losing) {
+    srv->losing = lose > 0;
+    g_object_set(srv->gv, "gvsp-lost-ratio", srv->losing ? 1.0 : srv->drop_ratio, nullptr);
+  }
   const Image& img = srv->frames[index % srv->frames.size()];
   const unsigned bits = (static_cast<unsigned>(pixel_format) >> 16) & 0xffu;
   const std::size_t bytes_pp = std::max<std::size_t>(1, bits / 8);
@@ -345,13 +360,18 @@ void read_commands(Server* srv, bool exit_on_eof) {
         if (w == "width") reg = ARV_FAKE_CAMERA_REGISTER_WIDTH;
         else if (w == "height") reg = ARV_FAKE_CAMERA_REGISTER_HEIGHT;
         else if (w == "pixel-format") reg = ARV_FAKE_CAMERA_REGISTER_PIXEL_FORMAT;
+        if (w == "lose-next" && value >= 0 && value <= 1000000) {
+          srv->lose_next.store(static_cast<int>(value));
+          srv->say("fault " + w + " " + std::to_string(value));
+          continue;
+        }
         if (reg != 0 && value >= 0 && value <= 0xffffffffLL) {
           arv_fake_camera_write_register(srv->fake, reg, static_cast<guint32>(value));
           srv->say("fault " + w + " " + std::to_string(value));
           continue;
         }
       }
-      srv->say("error bad fault '" + line + "' (fault width|height|pixel-format VALUE)");
+      srv->say("error bad fault '" + line + "' (fault width|height|pixel-format|lose-next VALUE)");
       continue;
     }
     srv->say("error unknown command '" + line + "' (frame N, next, fault ..., quit)");
@@ -420,6 +440,8 @@ int main(int argc, char** argv) {
   // In trigger mode the fake checks for a software trigger once per 1/trigger_frequency.
   arv_fake_camera_set_trigger_frequency(fake, opt.trigger_poll_hz);
   srv->fake = fake;
+  srv->gv = gv;
+  srv->drop_ratio = opt.drop_ratio;
   arv_fake_camera_set_fill_pattern(fake, &fill_frame, srv.get());
 
   srv->say("ready " + address);

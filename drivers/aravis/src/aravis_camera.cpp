@@ -2,10 +2,12 @@
 // GError and its message ends up in CaptureResult::reason or CameraStatus::last_error.
 #include "cellalign/aravis/aravis_camera.hpp"
 #include "cellalign/aravis/frame_order.hpp"
+#include "cellalign/aravis/thread_probe.hpp"
 
 #include <arv.h>
 #include <arpa/inet.h>
 #include <time.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
@@ -110,7 +112,20 @@ struct Connection {
   ArvPixelFormat pixel_format = ARV_PIXEL_FORMAT_MONO_8;
   std::string description;
   bool acquiring = false;
+  // The stream thread's id, from the stream callback's INIT event (runs on that thread).
+  std::atomic<pid_t> stream_tid{0};
 };
+
+// aravis stream callback: runs on the stream thread. Only INIT is used (the thread's id for
+// the readiness check in connect()); per-buffer events return at once.
+void on_stream_event(void* user_data, ArvStreamCallbackType type, ArvBuffer* /*buffer*/) noexcept {
+  if (type == ARV_STREAM_CALLBACK_TYPE_INIT) static_cast<std::atomic<pid_t>*>(user_data)->store(gettid());
+}
+
+// Packets the stream has taken in so far (every packet of every frame, complete or not).
+std::uint64_t received_packets(ArvStream* stream) noexcept {
+  return arv_stream_get_info_uint64_by_name(stream, "n_received_packets");
+}
 
 }  // namespace
 
@@ -310,10 +325,23 @@ std::unique_ptr<Connection> AravisCamera::Impl::connect(std::string& error) {
     take_error(gerr);
   }
 
-  c->stream = arv_camera_create_stream(c->camera, nullptr, nullptr, &gerr);
+  c->stream = arv_camera_create_stream(c->camera, &on_stream_event, &c->stream_tid, &gerr);
   if (c->stream == nullptr) return fail(who + ": cannot create the stream: " + take_error(gerr));
   for (int i = 0; i < options.stream_buffers; ++i)
     arv_stream_push_buffer(c->stream, arv_buffer_new_allocate(payload));
+
+  // Start acquisition only once the stream thread can receive (thread_probe.hpp says why: a
+  // frame sent before is lost whole). Bounded: a slow or unreadable thread state delays open by
+  // at most the limit, and the capture's re-trigger covers a frame lost after all.
+  {
+    const auto limit = std::chrono::steady_clock::now() + options.stream_ready_limit;
+    while (c->stream_tid.load() == 0 && std::chrono::steady_clock::now() < limit)
+      std::this_thread::sleep_for(std::chrono::milliseconds(1));
+    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(limit - std::chrono::steady_clock::now());
+    const aravis::ThreadWait ready =
+        aravis::wait_until_thread_polls(c->stream_tid.load(), std::max(left, std::chrono::milliseconds(0)));
+    if (ready != aravis::ThreadWait::in_poll) c->description += ", stream readiness not confirmed";
+  }
 
   // G_CALLBACK is a C-style cast; the cast to GCallback (void(*)(void)) is the GLib idiom.
   c->control_lost_handler = g_signal_connect_data(
@@ -471,10 +499,33 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     return r;
   }
 
-  const auto deadline = std::chrono::steady_clock::now() + timeout;
+  const auto triggered_at = std::chrono::steady_clock::now();
+  const auto deadline = triggered_at + timeout;
+  const std::uint64_t packets_at_trigger = received_packets(c.stream);
+  guint64 completed_at_trigger = 0, failures_at_trigger = 0, underruns_at_trigger = 0;
+  arv_stream_get_statistics(c.stream, &completed_at_trigger, &failures_at_trigger, &underruns_at_trigger);
+  int retriggers = 0;
+  auto next_retrigger = triggered_at + options.retrigger_after;
   for (;;) {
-    const auto left = std::chrono::duration_cast<std::chrono::microseconds>(deadline - std::chrono::steady_clock::now());
+    const auto now = std::chrono::steady_clock::now();
+    const auto left = std::chrono::duration_cast<std::chrono::microseconds>(deadline - now);
     if (left.count() <= 0) break;
+    if (options.retrigger_after.count() > 0 && retriggers < options.max_retriggers && now >= next_retrigger &&
+        received_packets(c.stream) == packets_at_trigger) {
+      // Nothing at all has come since the trigger: no frame is on its way, trigger again.
+      arv_camera_software_trigger(c.camera, &gerr);
+      if (gerr) {
+        const std::string msg = c.description + ": TriggerSoftware (again) failed: " + take_error(gerr);
+        request_reconnect(c, msg, kLostDead);
+        r.status = CaptureStatus::link_lost;
+        r.reason = msg;
+        return r;
+      }
+      ++retriggers;
+      next_retrigger = now + options.retrigger_after;
+      std::lock_guard slock(status_mutex);
+      ++stat.retriggers;
+    }
     // Slices of at most 50 ms so a control-lost during the wait ends it early.
     const auto slice = std::min<std::int64_t>(left.count(), 50'000);
     ArvBuffer* buf = arv_stream_timeout_pop_buffer(c.stream, static_cast<guint64>(slice));
@@ -574,7 +625,25 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
   }
 
   r.status = CaptureStatus::timeout;
-  r.reason = c.description + ": no frame within " + std::to_string(timeout.count()) + " ms of the trigger";
+  {
+    // What the stream saw meanwhile tells a silent camera (no packets: trigger ignored, wrong
+    // stream destination, firewall) from frames that arrived broken or found no free buffer.
+    guint64 completed = 0, failures = 0, underruns = 0;
+    arv_stream_get_statistics(c.stream, &completed, &failures, &underruns);
+    gint in_queue = 0, out_queue = 0;
+    arv_stream_get_n_buffers(c.stream, &in_queue, &out_queue);
+    char why[256];
+    std::snprintf(why, sizeof why,
+                  ": no frame within %lld ms of the trigger (%d re-trigger%s; meanwhile the stream received %llu "
+                  "packets, completed %llu frames, failed %llu, lacked a buffer %llu times; buffers free %d, "
+                  "waiting %d)",
+                  static_cast<long long>(timeout.count()), retriggers, retriggers == 1 ? "" : "s",
+                  static_cast<unsigned long long>(received_packets(c.stream) - packets_at_trigger),
+                  static_cast<unsigned long long>(completed - completed_at_trigger),
+                  static_cast<unsigned long long>(failures - failures_at_trigger),
+                  static_cast<unsigned long long>(underruns - underruns_at_trigger), in_queue, out_queue);
+    r.reason = c.description + why;
+  }
   {
     std::lock_guard slock(status_mutex);
     ++stat.timeouts;
@@ -605,6 +674,13 @@ AravisCamera::AravisCamera(AravisCameraOptions options) : impl_(std::make_unique
     throw std::invalid_argument("AravisCameraOptions.reconnect_backoff_min/max: " +
                                 std::to_string(o.reconnect_backoff_min.count()) + "/" +
                                 std::to_string(o.reconnect_backoff_max.count()) + " ms: need 0 < min <= max");
+  if (o.retrigger_after.count() < 0 || o.max_retriggers < 0 || o.max_retriggers > 10)
+    throw std::invalid_argument("AravisCameraOptions.retrigger_after/max_retriggers: " +
+                                std::to_string(o.retrigger_after.count()) + " ms / " + std::to_string(o.max_retriggers) +
+                                " must be >= 0 ms / 0..10");
+  if (o.stream_ready_limit.count() < 0)
+    throw std::invalid_argument("AravisCameraOptions.stream_ready_limit: " +
+                                std::to_string(o.stream_ready_limit.count()) + " ms must be >= 0");
   if (o.max_consecutive_timeouts < 1)
     throw std::invalid_argument("AravisCameraOptions.max_consecutive_timeouts: " +
                                 std::to_string(o.max_consecutive_timeouts) + " must be >= 1");

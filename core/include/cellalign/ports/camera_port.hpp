@@ -59,6 +59,7 @@ struct CameraStatus {
   std::uint64_t frames_ok = 0;
   std::uint64_t frames_rejected = 0;  // incomplete, wrong size, wrong format
   std::uint64_t timeouts = 0;
+  std::uint64_t retriggers = 0;       // triggers sent again because no packet answered the first
   std::uint64_t reconnects = 0;
   std::string last_error;
 };

@@ -54,6 +54,15 @@ struct AravisCameraOptions {
   // Consecutive capture timeouts (trigger accepted, no frame) after which the link is declared
   // lost and rebuilt (a camera that rebooted accepts commands but no longer streams to us).
   int max_consecutive_timeouts = 3;
+  // A capture whose trigger has drawn no packet at all after this long triggers again, at most
+  // max_retriggers times within its timeout (a camera still busy with a previous exposure
+  // ignores a trigger; a frame sent before the stream could receive is lost whole). 0: never.
+  // The frame still has to start after the first trigger; the robot is still at the pose.
+  std::chrono::milliseconds retrigger_after{1000};
+  int max_retriggers = 2;
+  // How long connect() waits for the stream thread to be able to receive before starting
+  // acquisition (thread_probe.hpp).
+  std::chrono::milliseconds stream_ready_limit{2000};
   // When > 0, open() and every reconnect refuse a camera whose configured image is not this size.
   int expected_width = 0;
   int expected_height = 0;
@@ -76,7 +85,8 @@ class AravisCamera final : public CameraPort {
   bool open() noexcept override;
   void close() noexcept override;
   // Software trigger (TriggerMode On, TriggerSource Software, TriggerSoftware), then waits up
-  // to `timeout` for the complete frame. Frame::host_time_ns is CLOCK_MONOTONIC read just before
+  // to `timeout` for the complete frame (re-triggering as AravisCameraOptions::retrigger_after
+  // says). Frame::host_time_ns is CLOCK_MONOTONIC read just before
   // the trigger command is sent (the exposure starts after that, by the camera's trigger
   // latency); frame_id and camera_timestamp_ns are the camera's block id and timestamp as
   // delivered (GEV 1.x block ids are 16-bit and wrap 65535 -> 1).
