@@ -235,10 +235,14 @@ TEST(AravisCamera, AFrameLostWholeIsTriggeredAgain) {
   ASSERT_EQ(fake.read_line(2s).value_or(""), "frame 1");
   ASSERT_TRUE(fake.write_line("fault lose-next 1"));
   ASSERT_EQ(fake.read_line(2s).value_or(""), "fault lose-next 1");
+  const std::int64_t before = monotonic_ns();
   const auto r = cam.capture(kFrameTimeout);
   ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
   EXPECT_TRUE(same_pixels(r.frame.image, frames[1]));
   EXPECT_EQ(cam.status().retriggers, 1u);
+  // The frame's time is the second trigger's, 300 ms after the first (not the first's).
+  EXPECT_GE(r.frame.host_time_ns - before, 300'000'000);
+  EXPECT_LT(r.frame.host_time_ns - before, 300'000'000 + 1'000'000'000);
   EXPECT_EQ(cam.status().timeouts, 0u);
 
   // Two frames lost and no re-trigger allowed: a timeout whose reason says nothing arrived.

@@ -207,13 +207,10 @@ class ExternalCell {
 };
 
 // The job of `cellalign cell`: NEW_JOB, every point `rounds` times (round robin), SOLVE.
-// A CAPTURE that ends in CAPTURE_TIMEOUT is retried up to twice, as a PLC does (counted in
-// `retried`): the fake camera sometimes delivers no frame for the first trigger(s) after the
-// daemon opened it (seen in fresh-clone runs, cause not found; docs/daemon.md).
+// No capture is retried: a refused one is counted in `refused`.
 struct JobRun {
   StateBlock after_solve;
   int refused = 0;
-  int retried = 0;
   std::vector<double> capture_ms;
   double solve_ms = 0;
 };

@@ -49,30 +49,16 @@ void expect_republished(const StateBlock& before, const StateBlock& after, bool 
   EXPECT_EQ(after.state(), before.state());
 }
 
-// One CAPTURE, retried (as a PLC does) up to twice on CAPTURE_TIMEOUT: these tests are about what
-// survives a restart, and a fake-camera frame that does not arrive within 3 s on a loaded
-// 2-core machine (seen once in 346 tests, cause not found) is not their subject. Any other code,
-// or three timeouts in a row, fails.
+// One CAPTURE at the point's pose for that round.
 StateBlock capture(OwnCell& cell, PlcClient& plc, std::size_t point, std::size_t round) {
   cell.position(cell.observations_of_point(point).at(round));
-  StateBlock s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
-  for (int retry = 1; retry <= 2 && s.code() == static_cast<std::uint16_t>(ResultCode::capture_timeout); ++retry) {
-    std::printf("capture of point %zu: retry %d after CAPTURE_TIMEOUT\n", point + 1, retry);
-    s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
-  }
-  return s;
+  return plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
 }
 
-// The first CAPTURE after a SIGKILL and restart. Known limit: the fake camera may still stream
-// to the dead process until its control heartbeat expires, so that capture can end in
-// CAPTURE_TIMEOUT (6); a PLC retries a refused capture, and so does this.
+// The first CAPTURE after a SIGKILL and restart: the camera was left acquiring towards the
+// dead process; the driver's AcquisitionStop on connect takes it back (no retry here).
 StateBlock capture_after_restart(OwnCell& cell, PlcClient& plc, std::size_t point, std::size_t round) {
-  StateBlock s = capture(cell, plc, point, round);
-  for (int retry = 1; retry <= 3 && s.code() == static_cast<std::uint16_t>(ResultCode::capture_timeout); ++retry) {
-    std::printf("first capture after the restart: retry %d after CAPTURE_TIMEOUT\n", retry);
-    s = capture(cell, plc, point, round);
-  }
-  return s;
+  return capture(cell, plc, point, round);
 }
 
 void expect_good_frame(const StateBlock& s) {

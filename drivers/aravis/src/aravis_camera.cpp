@@ -10,6 +10,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <array>
 #include <atomic>
 #include <condition_variable>
 #include <cstdio>
@@ -247,6 +248,12 @@ std::unique_ptr<Connection> AravisCamera::Impl::connect(std::string& error) {
     }
   }
   const std::string who = c->description;
+
+  // A known state first: a controller that died without stopping acquisition (killed, power
+  // cut) can leave the camera acquiring and streaming to its old address, which the camera may
+  // keep after we set ours. AcquisitionStop closes that stream; on an idle camera it is a no-op.
+  arv_camera_stop_acquisition(c->camera, &gerr);
+  take_error(gerr);
 
   if (arv_camera_is_gv_device(c->camera)) {
     if (options.packet_size > 0) {
@@ -506,6 +513,10 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
   arv_stream_get_statistics(c.stream, &completed_at_trigger, &failures_at_trigger, &underruns_at_trigger);
   int retriggers = 0;
   auto next_retrigger = triggered_at + options.retrigger_after;
+  // Every trigger sent, first one at [0]: a frame answers the last one sent before its first
+  // packet, and its host time is that trigger's (max_retriggers <= 10, checked).
+  std::array<aravis::TriggerClocks, 11> triggers{};
+  triggers[0] = trigger_clocks;
   for (;;) {
     const auto now = std::chrono::steady_clock::now();
     const auto left = std::chrono::duration_cast<std::chrono::microseconds>(deadline - now);
@@ -522,6 +533,8 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
         return r;
       }
       ++retriggers;
+      triggers[static_cast<std::size_t>(retriggers)] = {static_cast<std::int64_t>(g_get_real_time()) * 1000,
+                                                       static_cast<std::int64_t>(monotonic_now_ns())};
       next_retrigger = now + options.retrigger_after;
       std::lock_guard slock(status_mutex);
       ++stat.retriggers;
@@ -617,6 +630,12 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     r.frame.frame_id = arv_buffer_get_frame_id(buf);
     r.frame.camera_timestamp_ns = arv_buffer_get_timestamp(buf);
     r.frame.host_time_ns = trigger_host_ns;
+    for (int k = retriggers; k > 0; --k) {
+      if (static_cast<std::int64_t>(arv_buffer_get_system_timestamp(buf)) >= triggers[static_cast<std::size_t>(k)].real_ns) {
+        r.frame.host_time_ns = triggers[static_cast<std::size_t>(k)].monotonic_ns;
+        break;
+      }
+    }
     arv_stream_push_buffer(c.stream, buf);
     r.status = CaptureStatus::ok;
     std::lock_guard slock(status_mutex);

@@ -88,7 +88,7 @@ class AravisCamera final : public CameraPort {
   // to `timeout` for the complete frame (re-triggering as AravisCameraOptions::retrigger_after
   // says). Frame::host_time_ns is CLOCK_MONOTONIC read just before
   // the trigger command is sent (the exposure starts after that, by the camera's trigger
-  // latency); frame_id and camera_timestamp_ns are the camera's block id and timestamp as
+  // latency; after a re-trigger, of the trigger the frame answers); frame_id and camera_timestamp_ns are the camera's block id and timestamp as
   // delivered (GEV 1.x block ids are 16-bit and wrap 65535 -> 1).
   CaptureResult capture(std::chrono::milliseconds timeout) noexcept override;
   CameraStatus status() const noexcept override;
