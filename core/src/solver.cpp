@@ -436,7 +436,7 @@ std::vector<double> paper_scores(const std::vector<Prepared>& prep, const std::v
 
 std::vector<std::size_t> trim_by_paper_score(const std::vector<Prepared>& prep, const std::vector<Linearized>& lin,
                                              const std::vector<std::size_t>& subset, double keep_fraction,
-                                             SolveOptions::TrimScore how) {
+                                             SolveOptions::TrimScore how, SolveOptions::TrimScope scope) {
   std::vector<double> scores;
   if (how == SolveOptions::TrimScore::ray_distance) {
     scores = paper_scores(prep, subset);
@@ -445,11 +445,29 @@ std::vector<std::size_t> trim_by_paper_score(const std::vector<Prepared>& prep, 
     for (std::size_t k : subset)
       scores[k] = lin[k].valid ? lin[k].residual.norm() : std::numeric_limits<double>::infinity();
   }
-  std::vector<std::size_t> order = subset;
-  std::stable_sort(order.begin(), order.end(), [&](std::size_t x, std::size_t y) { return scores[x] < scores[y]; });
-  const std::size_t keep = std::max<std::size_t>(
-      4, static_cast<std::size_t>(std::floor(keep_fraction * static_cast<double>(subset.size()) + 1e-9)));
-  if (keep < order.size()) order.resize(keep);
+  const auto best_first = [&](std::size_t x, std::size_t y) { return scores[x] < scores[y]; };
+  const auto kept_of = [&](std::size_t n, std::size_t at_least) {
+    return std::max<std::size_t>(at_least, static_cast<std::size_t>(std::floor(keep_fraction * static_cast<double>(n) + 1e-9)));
+  };
+  std::vector<std::size_t> order;
+  if (scope == SolveOptions::TrimScope::global) {
+    order = subset;
+    std::stable_sort(order.begin(), order.end(), best_first);
+    if (const std::size_t keep = kept_of(subset.size(), 4); keep < order.size()) order.resize(keep);
+  } else {
+    std::vector<std::size_t> points;
+    for (std::size_t k : subset) points.push_back(prep[k].point);
+    std::sort(points.begin(), points.end());
+    points.erase(std::unique(points.begin(), points.end()), points.end());
+    for (std::size_t p : points) {
+      std::vector<std::size_t> of_point;
+      for (std::size_t k : subset)
+        if (prep[k].point == p) of_point.push_back(k);
+      std::stable_sort(of_point.begin(), of_point.end(), best_first);
+      of_point.resize(std::min(of_point.size(), kept_of(of_point.size(), 1)));
+      order.insert(order.end(), of_point.begin(), of_point.end());
+    }
+  }
   std::sort(order.begin(), order.end());
   return order;
 }
@@ -654,7 +672,7 @@ SolveReport solve_valid(const SolveProblem& problem, const SolveOptions& options
     const double keep = options.trim_keep_fraction.value_or(0.8);
     if (several && keep < 1.0) {
       linearize_all(problem, prep, pose, n, lin);
-      used = trim_by_paper_score(prep, lin, all, keep, options.trim_score);
+      used = trim_by_paper_score(prep, lin, all, keep, options.trim_score, options.trim_scope);
       r = refine_subset(problem, prep, lin, used, pose, false);
       report.stats.refine_iterations += r.iterations;
       pose = r.base_from_workpiece;
@@ -747,7 +765,8 @@ SolveReport solve_valid(const SolveProblem& problem, const SolveOptions& options
                   "no consensus: only " + std::to_string(used.size()) + " of " + std::to_string(count) +
                       " observations agree within the noise model");
     if (options.trim_keep_fraction && *options.trim_keep_fraction < 1.0) {
-      const std::vector<std::size_t> kept = trim_by_paper_score(prep, lin, used, *options.trim_keep_fraction, options.trim_score);
+      const std::vector<std::size_t> kept = trim_by_paper_score(prep, lin, used, *options.trim_keep_fraction, options.trim_score,
+                                                                   options.trim_scope);
       for (std::size_t k : used)
         if (!std::binary_search(kept.begin(), kept.end(), k)) reasons[k] = "trimmed: outside the kept fraction (the paper's fixed trim)";
       used = kept;

@@ -51,6 +51,7 @@ struct SolveArgs {
   std::string truth;
   std::vector<double> poi;
   double trim = 1.0;
+  std::string trim_scope = "global";
   std::string out;
 };
 
@@ -161,6 +162,7 @@ int run_solve(const SolveArgs& a) {
     return kExitBadInput;
   }
   if (a.trim < 1.0) options.trim_keep_fraction = a.trim;
+  options.trim_scope = a.trim_scope == "per-point" ? SolveOptions::TrimScope::per_point : SolveOptions::TrimScope::global;
   if (a.poi.size() % 3 != 0) {
     std::cerr << "cellalign solve: --poi takes x,y,z triples\n";
     return kExitBadInput;
@@ -239,6 +241,10 @@ void add_solve_command(CLI::App& app, int& exit_code) {
       ->delimiter(',');
   cmd->add_option("--trim", args->trim, "keep only this fraction by ray distance (the paper's 0.8); 1 = off")
       ->check(CLI::Range(0.05, 1.0));
+  cmd->add_option("--trim-scope", args->trim_scope,
+                  "global: keep that fraction of all images, sorted in one list; per-point: of each point's images (3 of 4)")
+      ->check(CLI::IsMember({"per-point", "global"}))
+      ->capture_default_str();
   cmd->add_option("--out", args->out, "also write the result document to this file (atomically)");
   cmd->footer(
       "Example:\n  cellalign solve job/session.json --noise 0.1,0.1,0.02 --json > result.json\n"

@@ -135,7 +135,7 @@ int main(int argc, char** argv) {
   report_row("6 images", "paper", p6);
 
   // --- 24 images, 4 per point at varied poses.
-  std::vector<TrialError> r24, p24t, p24, p24r;
+  std::vector<TrialError> r24, p24t, p24, p24r, p24g;
   for (int i = 0; i < trials; ++i) {
     SimulationOptions so;
     so.seed = 100000 + seed0 + static_cast<std::uint64_t>(i);
@@ -148,11 +148,15 @@ int main(int argc, char** argv) {
     SolveOptions by_residual = options_for(SolveMethod::paper);
     by_residual.trim_score = SolveOptions::TrimScore::reprojection;
     p24r.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, by_residual)));
+    SolveOptions one_list = options_for(SolveMethod::paper);
+    one_list.trim_scope = SolveOptions::TrimScope::per_point;
+    p24g.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, one_list)));
   }
   report_row("24 images", "robust", r24);
   report_row("24 images", "paper 80% trim", p24t);
   report_row("24 images", "paper no trim", p24);
   report_row("24 images", "paper trim (px)", p24r);
+  report_row("24 images", "paper trim/point", p24g);
 
   // --- one gross outlier among 24.
   struct OutlierCase {

@@ -51,6 +51,34 @@ TEST(Solver, ExactOnNoiseFreeData) {
   }
 }
 
+TEST(Solver, PaperTrimKeepsItsFractionGloballyOrPerPoint) {
+  // 6 points x 4 images: one global list keeps floor(0.8 x 24) = 19; per point floor(0.8 x 4) = 3
+  // of each point's 4, 18 in all.
+  const SimulatedCell cell = make_cell(4, 21);
+  const SolveProblem problem = solve_problem_from_session(cell.session);
+  for (SolveOptions::TrimScope scope : {SolveOptions::TrimScope::global, SolveOptions::TrimScope::per_point}) {
+    SolveOptions o;
+    o.method = SolveMethod::paper;
+    o.trim_scope = scope;
+    const SolveReport r = solve_workpiece_pose(problem, o);
+    ASSERT_TRUE(r.ok()) << r.message;
+    std::vector<int> used_of_point(problem.points.size(), 0);
+    int used = 0;
+    for (std::size_t k = 0; k < r.observations.size(); ++k)
+      if (r.observations[k].used) {
+        ++used;
+        ++used_of_point[problem.observations[k].point];
+      }
+    if (scope == SolveOptions::TrimScope::global) {
+      EXPECT_EQ(used, 19);
+    } else {
+      EXPECT_EQ(used, 18);
+      for (int n : used_of_point) EXPECT_EQ(n, 3);
+    }
+    EXPECT_LT(point_rms(r.base_from_workpiece, cell.base_from_workpiece, problem), 1.0);
+  }
+}
+
 TEST(Solver, PaperSessionOfTable4Solves) {
   // The paper's own poses with pixels rendered from its reference frame and our hand-eye.
   const SimulatedCell cell = make_cell(1, 3);
