@@ -21,6 +21,11 @@ namespace {
 std::atomic<long> g_allocations{0};
 }
 
+// Under ASan or TSan the sanitizer's runtime owns malloc: interposing it as well crashes the
+// process before main. There the test skips; the normal build measures the count.
+#if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
+#define CELLALIGN_MALLOC_OWNED_BY_SANITIZER 1
+#else
 extern "C" {
 void* __libc_malloc(std::size_t);
 void* __libc_calloc(std::size_t, std::size_t);
@@ -41,11 +46,15 @@ void* realloc(void* p, std::size_t n) noexcept {
 }
 void free(void* p) noexcept { __libc_free(p); }
 }
+#endif
 
 namespace cellalign::kuka_rsi {
 namespace {
 
 TEST(RsiReceiveLoop, DoesNotAllocate) {
+#ifdef CELLALIGN_MALLOC_OWNED_BY_SANITIZER
+  GTEST_SKIP() << "built with a sanitizer that owns malloc; the allocation count is measured in the normal build";
+#endif
   PoseStore store;
   RsiOptions o;
   o.bind_address = "127.0.0.1";
