@@ -15,8 +15,10 @@
 //     along the fitted ellipses' normals (straight lines in undistorted pixels, sampled in the
 //     distorted image) and refits.
 //  4. Centre: rings from the concentric ellipses (their centres move linearly with r^2, the
-//     intercept at r = 0 is the image of the common centre); holes as the pole of the plane's
-//     vanishing line with respect to the ellipse; re-distorted into the frame's pixels.
+//     intercept at r = 0 is the image of the common centre); holes with a plane normal as a 3-D
+//     circle fitted to the edge points, then refined on the grey levels of the profiles by a
+//     model of the surface edge and the bore wall (fit_hole_profiles); without a normal, the
+//     ellipse centre uncorrected; re-distorted into the frame's pixels.
 #include "cellalign/detection.hpp"
 
 #include <opencv2/core.hpp>
@@ -62,6 +64,10 @@ constexpr double kCos35 = 0.8191520442889918;
 // profile, so their formal value holds; holes keep the wall's systematic pull.
 constexpr double kSigmaScaleRing = 1.0;
 constexpr double kSigmaScaleHole = 2.0;
+// Holes refined by the grey-level profile model (fit_hole_profiles): its formal variance holds
+// the noise but not the remaining model error (texture, the normal's prior); calibrated on the
+// bench's 60 rendered frames (per-axis RMS error over the mean sigma 1.38 at 2.0).
+constexpr double kSigmaScaleHoleProfile = 2.8;
 constexpr double kSigmaFloorPx = 0.004;
 
 std::string fmt(double v, int digits = 3) {
@@ -944,6 +950,458 @@ std::optional<HoleFit> fit_hole_with_normal(const std::vector<Eigen::Vector2d>& 
   return out;
 }
 
+// ---------------------------------------------------------------------------------------------
+// Holes with a known plane normal, last stage: the grey levels themselves.
+//
+// The gradient peaks above locate the surface edge well wherever the bore wall's band is wide or
+// absent, but where it is 1 to 4 px wide (near-frontal views) the wall's inner edge merges with
+// the surface edge and pulls the peak inwards along an arc; trimming cannot remove a pull that
+// covers half the circle smoothly, and the circle fit turns it into a shift. So the last stage
+// models the profiles as the renderer's geometry makes them: along a profile line p + s d
+// (undistorted px, s outward) the grey is
+//   m(s) = alpha + kappa (rho T(s) + (1 - rho) T(s) B(s)),  T = Phi((s1 - s) / w),  B = Phi((s2 - s) / w),
+// T the blurred indicator of "inside the surface circle" and B of "inside the image of the
+// bottom circle" (the bore's far end): alpha is the plate, kappa the plate-to-void contrast and
+// rho the wall's share of it; where the bottom circle's image reaches beyond the surface edge
+// (the near side) T B = T and the profile is a single step. rho is one for the whole bore: with
+// a free wall level per profile a single step could be explained by either circle, and the
+// bottom circle would take over the surface edge. s1 is where the line meets the
+// surface circle (centre C, radius R, normal n: circle_conic_px), s2 where it meets the bottom
+// circle (centre D, same R and n; D is free, as the wall's place depends on the plate thickness
+// and on a normal known to 2 degrees only). Unknowns: C, D (mm, camera frame), log w and rho
+// shared, (alpha, kappa) per profile (uneven light, texture). Least squares on the samples
+// r = I - m, Gauss-Newton with Levenberg damping; the per-profile levels are eliminated by the
+// Schur complement. With E = rho + (1 - rho) B:
+//   dm/ds1 = kappa E phi(z1) / w,  dm/ds2 = kappa (1 - rho) T phi(z2) / w,  dm/drho = kappa T (1 - B),
+//   dm/dlog w = -kappa (E phi(z1) z1 + (1 - rho) T phi(z2) z2),  z_k = (s_k - s) / w,
+// and ds1/dC, ds2/dD by differences of the line-conic intersection. The centre's image is K C.
+// Phi and phi by table (linear interpolation at 1/128 steps over |z| <= 8: error below 2e-6,
+// against 20-40 ns per std::erf; the profile model evaluates a few hundred thousand).
+struct NormalTable {
+  static constexpr double kStep = 1.0 / 128.0;
+  static constexpr int kN = 8 * 128;
+  std::array<double, 2 * kN + 2> Phi{}, phi{};
+  NormalTable() {
+    for (int k = 0; k <= 2 * kN + 1; ++k) {
+      const double z = (k - kN) * kStep;
+      Phi[static_cast<std::size_t>(k)] = 0.5 * (1 + std::erf(z * 0.70710678118654752));
+      phi[static_cast<std::size_t>(k)] = 0.3989422804014327 * std::exp(-0.5 * z * z);
+    }
+  }
+  void eval(double z, double& P, double& p) const noexcept {
+    if (z <= -8.0) {
+      P = 0;
+      p = 0;
+      return;
+    }
+    if (z >= 8.0) {
+      P = 1;
+      p = 0;
+      return;
+    }
+    const double x = (z + 8.0) * 128.0;
+    const int k = static_cast<int>(x);
+    const double f = x - k;
+    const auto i = static_cast<std::size_t>(k);
+    P = Phi[i] + f * (Phi[i + 1] - Phi[i]);
+    p = phi[i] + f * (phi[i + 1] - phi[i]);
+  }
+};
+
+const NormalTable& normal_table() {
+  static const NormalTable table;
+  return table;
+}
+
+struct ProfileSet {
+  std::vector<Eigen::Vector2d> p, d;  // line origin (on the first circle) and outward direction
+  std::vector<double> I;              // samples, profile-major
+  int lo = 0, hi = 0;                 // sample offsets lo..hi along each line
+  std::size_t per() const { return static_cast<std::size_t>(hi - lo + 1); }
+};
+
+// Where the line p + s d meets the conic Qu: the root nearest `near` (largest when `largest`).
+std::optional<double> line_conic(const Eigen::Matrix3d& Qu, const Eigen::Vector2d& p, const Eigen::Vector2d& d, double near,
+                                 bool largest) {
+  const Eigen::Vector3d x0 = p.homogeneous(), x1(d.x(), d.y(), 0.0);
+  const double a = x1.dot(Qu * x1), b = x1.dot(Qu * x0), c = x0.dot(Qu * x0);
+  const double disc = b * b - a * c;
+  if (!(disc >= 0) || a == 0) return std::nullopt;
+  const double q = std::sqrt(disc);
+  const double r1 = (-b + q) / a, r2 = (-b - q) / a;
+  if (largest) return std::max(r1, r2);
+  return std::abs(r1 - near) < std::abs(r2 - near) ? r1 : r2;
+}
+
+struct ProfileModelFit {
+  Eigen::Vector3d C = Eigen::Vector3d::Zero();
+  Eigen::Vector2d centre_u = Eigen::Vector2d::Zero();
+  double var = 0;    // per axis, px^2, formal
+  double rms = 0;    // grey levels
+  std::size_t profiles = 0;
+};
+
+std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& h0, Eigen::Vector3d n, double R,
+                                                 double thickness_mm, double w0, double normal_sigma_deg) {
+  n.normalize();
+  if (n.dot(h0.C) < 0) n = -n;  // away from the camera: the bore's far end lies at C + t n
+  const Eigen::Vector3d u = n.unitOrthogonal(), v = n.cross(u);
+  const Eigen::Matrix3d& K = s.lens.K;
+  const Eigen::Matrix3d& Kinv = s.lens.Kinv;
+  const Eigen::Matrix3d Q0 = circle_conic_px(h0.C, n, R, Kinv);
+  const Eigen::Vector3d c0h = K * h0.C;
+  const double inside = c0h.dot(Q0 * c0h) < 0 ? -1.0 : 1.0;  // sign of the conic inside the circle
+
+  ProfileSet ps;
+  w0 = std::clamp(w0, 0.6, 3.0);
+  ps.hi = static_cast<int>(std::ceil(3 + 3 * w0));
+  ps.lo = -(ps.hi + 8);
+  const double radius_px = K(0, 0) * R / h0.C.z();
+  const int m = std::clamp(static_cast<int>(2 * kPi * radius_px / 3), 48, 240);
+  std::vector<double> prof(ps.per());
+  for (int i = 0; i < m; ++i) {
+    const double ph = 2 * kPi * (i + 0.25) / m;
+    const Eigen::Vector3d P = h0.C + R * (std::cos(ph) * u + std::sin(ph) * v);
+    const Eigen::Vector2d p = (K * P).hnormalized();
+    const Eigen::Vector3d g = Q0 * p.homogeneous();
+    Eigen::Vector2d d(g.x(), g.y());
+    if (!(d.norm() > 0)) continue;
+    d = d.normalized() * (inside < 0 ? 1.0 : -1.0);
+    bool ok = true;
+    for (int j = ps.lo; j <= ps.hi && ok; ++j) {
+      const Eigen::Vector2d q = s.lens.distort(p + j * d);
+      ok = s.sampler.sample(q.x(), q.y(), prof[static_cast<std::size_t>(j - ps.lo)]);
+    }
+    if (!ok) continue;
+    ps.p.push_back(p);
+    ps.d.push_back(d);
+    ps.I.insert(ps.I.end(), prof.begin(), prof.end());
+  }
+  const std::size_t np = ps.p.size();
+  if (np < 24) return std::nullopt;
+  const std::size_t per = ps.per();
+
+  // Parameters: theta = (C, depth t of the bore, tilt of the normal (2), log w, rho); levels
+  // (alpha, kappa) per profile. The bottom circle is centred at C + t n: a drilled bore is
+  // perpendicular to the surface, so where the wall shows, and how wide, measures the normal.
+  // The normal n(a, b) = normalise(n0 + a u + b v) is refined with the prior a, b ~ N(0,
+  // sigma_n^2): a normal 2 degrees off biases the centre by about 0.03 px through the
+  // perspective correction alone, and the wall and the ellipse's shape measure the tilt.
+  constexpr int kG = 8;
+  using VecG = Eigen::Matrix<double, kG, 1>;
+  using MatG = Eigen::Matrix<double, kG, kG>;
+  struct State {
+    Eigen::Vector3d C;
+    double t = 3.0;
+    Eigen::Vector2d tilt = Eigen::Vector2d::Zero();
+    double logw = 0;
+    double rho = 0.5;
+    std::vector<Eigen::Vector2d> lev;
+  };
+  struct Cross {
+    std::vector<double> s1, s2;
+    std::vector<char> has2;
+    std::vector<Eigen::Matrix<double, 1, 3>> ds1, ds2;  // by C
+    std::vector<double> dt2;                           // s2 by t
+    std::vector<Eigen::Matrix<double, 1, 2>> dn1, dn2;  // by the tilt
+    bool ok = true;
+  };
+  const Eigen::Vector3d n0 = n;
+  auto normal_of = [&](const Eigen::Vector2d& t) -> Eigen::Vector3d { return (n0 + t.x() * u + t.y() * v).normalized(); };
+  std::vector<char> use(np, 1);
+  auto crossings = [&](const Eigen::Vector3d& C, double t, const Eigen::Vector2d& tilt, bool with_derivatives) {
+    Cross x;
+    x.s1.assign(np, 0.0);
+    x.s2.assign(np, 0.0);
+    x.has2.assign(np, 0);
+    x.ds1.assign(np, Eigen::Matrix<double, 1, 3>::Zero());
+    x.ds2.assign(np, Eigen::Matrix<double, 1, 3>::Zero());
+    x.dn1.assign(np, Eigen::Matrix<double, 1, 2>::Zero());
+    x.dn2.assign(np, Eigen::Matrix<double, 1, 2>::Zero());
+    x.dt2.assign(np, 0.0);
+    const Eigen::Vector3d nn = normal_of(tilt);
+    const Eigen::Matrix3d Qt = circle_conic_px(C, nn, R, Kinv), Qb = circle_conic_px(C + t * nn, nn, R, Kinv);
+    std::array<Eigen::Matrix3d, 3> Qtp, Qbp;
+    std::array<Eigen::Matrix3d, 2> Qtn, Qbn;
+    Eigen::Matrix3d Qbt;
+    const double h = 1e-6 * C.norm();
+    constexpr double hn = 1e-6, ht = 1e-5;
+    if (with_derivatives) {
+      for (int k = 0; k < 3; ++k) {
+        Eigen::Vector3d e = Eigen::Vector3d::Zero();
+        e(k) = h;
+        Qtp[static_cast<std::size_t>(k)] = circle_conic_px(C + e, nn, R, Kinv);
+        Qbp[static_cast<std::size_t>(k)] = circle_conic_px(C + e + t * nn, nn, R, Kinv);
+      }
+      for (int k = 0; k < 2; ++k) {
+        Eigen::Vector2d e = tilt;
+        e(k) += hn;
+        const Eigen::Vector3d np_ = normal_of(e);
+        Qtn[static_cast<std::size_t>(k)] = circle_conic_px(C, np_, R, Kinv);
+        Qbn[static_cast<std::size_t>(k)] = circle_conic_px(C + t * np_, np_, R, Kinv);
+      }
+      Qbt = circle_conic_px(C + (t + ht) * nn, nn, R, Kinv);
+    }
+    for (std::size_t i = 0; i < np; ++i) {
+      const auto s1 = line_conic(Qt, ps.p[i], ps.d[i], 0.0, false);
+      if (!s1 || std::abs(*s1) > 6.0) {
+        if (use[i]) x.ok = false;
+        continue;
+      }
+      x.s1[i] = *s1;
+      const auto s2 = line_conic(Qb, ps.p[i], ps.d[i], 0.0, true);
+      x.has2[i] = s2.has_value() ? 1 : 0;
+      if (s2) x.s2[i] = *s2;
+      if (!with_derivatives) continue;
+      for (int k = 0; k < 3; ++k) {
+        const auto a = line_conic(Qtp[static_cast<std::size_t>(k)], ps.p[i], ps.d[i], *s1, false);
+        x.ds1[i](k) = a ? (*a - *s1) / h : 0.0;
+        if (s2) {
+          const auto b = line_conic(Qbp[static_cast<std::size_t>(k)], ps.p[i], ps.d[i], *s2, true);
+          x.ds2[i](k) = b ? (*b - *s2) / h : 0.0;
+        }
+      }
+      for (int k = 0; k < 2; ++k) {
+        const auto a = line_conic(Qtn[static_cast<std::size_t>(k)], ps.p[i], ps.d[i], *s1, false);
+        x.dn1[i](k) = a ? (*a - *s1) / hn : 0.0;
+        if (s2) {
+          const auto b = line_conic(Qbn[static_cast<std::size_t>(k)], ps.p[i], ps.d[i], *s2, true);
+          x.dn2[i](k) = b ? (*b - *s2) / hn : 0.0;
+        }
+      }
+      if (s2) {
+        const auto b = line_conic(Qbt, ps.p[i], ps.d[i], *s2, true);
+        x.dt2[i] = b ? (*b - *s2) / ht : 0.0;
+      }
+    }
+    return x;
+  };
+  struct Basis {
+    double T, B, pT, pB, z1, z2;
+  };
+  const NormalTable& nt = normal_table();
+  auto basis = [&](const Cross& x, std::size_t i, int j, double w) {
+    Basis q;
+    q.z1 = (x.s1[i] - j) / w;
+    nt.eval(q.z1, q.T, q.pT);
+    if (x.has2[i]) {
+      q.z2 = (x.s2[i] - j) / w;
+      nt.eval(q.z2, q.B, q.pB);
+    } else {
+      q.z2 = q.B = q.pB = 0;
+    }
+    return q;
+  };
+  auto sample = [&](std::size_t i, int j) { return ps.I[i * per + static_cast<std::size_t>(j - ps.lo)]; };
+  // Levels by linear least squares for a given geometry; returns the cost.
+  // Levels by linear least squares for a given geometry; returns the cost. `stride` > 1 uses
+  // every stride-th profile only (the choice of a start).
+  std::vector<double> shape(per);
+  auto solve_levels = [&](const Cross& x, double w, double rho, std::vector<Eigen::Vector2d>& lev, std::size_t stride = 1) {
+    double cost = 0;
+    lev.assign(np, Eigen::Vector2d::Zero());
+    for (std::size_t i = 0; i < np; i += stride) {
+      if (!use[i]) continue;
+      // Closed-form 2 x 2 least squares for y = alpha + kappa f.
+      double sf = 0, sff = 0, sy = 0, sfy = 0, syy = 0;
+      for (int j = ps.lo; j <= ps.hi; ++j) {
+        const Basis q = basis(x, i, j, w);
+        const double f = q.T * (rho + (1 - rho) * q.B);
+        const double y = sample(i, j);
+        shape[static_cast<std::size_t>(j - ps.lo)] = f;
+        sf += f;
+        sff += f * f;
+        sy += y;
+        sfy += f * y;
+        syy += y * y;
+      }
+      const double nn = static_cast<double>(per);
+      const double det = nn * sff - sf * sf;
+      if (!(det > 1e-9 * nn * nn)) {
+        lev[i] = Eigen::Vector2d(sy / nn, 0.0);
+        cost += syy - sy * sy / nn;
+        continue;
+      }
+      const double kappa = (nn * sfy - sf * sy) / det;
+      const double alpha = (sy - kappa * sf) / nn;
+      lev[i] = Eigen::Vector2d(alpha, kappa);
+      // Residual sum of squares of the linear fit, in closed form.
+      cost += std::max(0.0, syy - alpha * sy - kappa * sfy);
+    }
+    return cost;
+  };
+
+  State st;
+  st.C = h0.C;
+  st.logw = std::log(w0);
+  // The bottom circle's start: the plate thickness along the normal, and a few depths around it
+  // (a normal 2 degrees off moves the wall by about t sin 2 deg); the best by the level fit.
+  double best = std::numeric_limits<double>::infinity();
+  // Near-frontal views make the wall's place depend strongly on the normal's small error, so
+  // the start also tries the normal turned by the prior's sigma in four directions.
+  const double sigma_start = std::max(normal_sigma_deg, 0.05) * kPi / 180.0;
+  const std::array<Eigen::Vector2d, 5> tilts{Eigen::Vector2d(0, 0), Eigen::Vector2d(sigma_start, 0),
+                                             Eigen::Vector2d(-sigma_start, 0), Eigen::Vector2d(0, sigma_start),
+                                             Eigen::Vector2d(0, -sigma_start)};
+  for (const Eigen::Vector2d& tilt0 : tilts)
+    for (double t : {thickness_mm, 0.5 * thickness_mm, 1.5 * thickness_mm}) {
+      const Cross x = crossings(h0.C, t, tilt0, false);
+      if (!x.ok) continue;
+      std::vector<Eigen::Vector2d> lev;
+      const double cost = solve_levels(x, w0, st.rho, lev, 3);
+      if (cost < best) {
+        best = cost;
+        st.t = t;
+        st.tilt = tilt0;
+      }
+    }
+  if (!std::isfinite(best)) return std::nullopt;
+  {
+    const Cross x = crossings(h0.C, st.t, st.tilt, false);
+    best = solve_levels(x, w0, st.rho, st.lev);
+  }
+  // Noise variance from the start's level fit (grey^2 per sample), for the prior's weight.
+  const double noise_var = best / std::max(1.0, static_cast<double>(np * per) - static_cast<double>(2 * np));
+  const double sigma_n = std::max(normal_sigma_deg, 0.05) * kPi / 180.0;
+  const double prior_weight = noise_var / (sigma_n * sigma_n);
+  double lambda = 1e-3;
+  double cost = best + prior_weight * st.tilt.squaredNorm();
+  MatG S_last = MatG::Identity();
+  for (int round = 0; round < 2; ++round) {
+    for (int it = 0; it < 15; ++it) {
+      const Cross x = crossings(st.C, st.t, st.tilt, true);
+      if (!x.ok) return std::nullopt;
+      const double w = std::exp(st.logw);
+      const double rho = st.rho;
+      std::vector<Eigen::Matrix2d> Ainv(np);
+      std::vector<Eigen::Matrix<double, 2, kG>> Bm(np);
+      std::vector<Eigen::Vector2d> ar(np);
+      MatG S = MatG::Zero();
+      VecG rhs = VecG::Zero();
+      for (std::size_t i = 0; i < np; ++i) {
+        if (!use[i]) continue;
+        // Per sample the model depends on the globals only through (s1, s2, log w, rho): sums are
+        // taken in that space (h) and mapped to the globals once per profile, g = M h.
+        Eigen::Matrix2d A = Eigen::Matrix2d::Zero();
+        Eigen::Matrix<double, 2, 4> Lh = Eigen::Matrix<double, 2, 4>::Zero();
+        Eigen::Matrix4d H = Eigen::Matrix4d::Zero();
+        Eigen::Vector4d hr = Eigen::Vector4d::Zero();
+        Eigen::Vector2d ai = Eigen::Vector2d::Zero();
+        const double kappa = st.lev[i](1);
+        for (int j = ps.lo; j <= ps.hi; ++j) {
+          const Basis q = basis(x, i, j, w);
+          const double E = rho + (1 - rho) * q.B;
+          const double r = sample(i, j) - (st.lev[i](0) + kappa * q.T * E);
+          const Eigen::Vector2d l(1.0, q.T * E);
+          const Eigen::Vector4d hv(kappa * E * q.pT / w, kappa * (1 - rho) * q.T * q.pB / w,
+                                   -kappa * (E * q.pT * q.z1 + (1 - rho) * q.T * q.pB * q.z2), kappa * q.T * (1 - q.B));
+          A += l * l.transpose();
+          Lh += l * hv.transpose();
+          H += hv * hv.transpose();
+          hr += hv * r;
+          ai += l * r;
+        }
+        Eigen::Matrix<double, kG, 4> M = Eigen::Matrix<double, kG, 4>::Zero();
+        M.block<3, 1>(0, 0) = x.ds1[i].transpose();
+        M.block<3, 1>(0, 1) = x.ds2[i].transpose();
+        M(3, 1) = x.dt2[i];
+        M.block<2, 1>(4, 0) = x.dn1[i].transpose();
+        M.block<2, 1>(4, 1) = x.dn2[i].transpose();
+        M(6, 2) = 1;
+        M(7, 3) = 1;
+        const Eigen::Matrix<double, 2, kG> Bi = Lh * M.transpose();
+        S += M * H * M.transpose();
+        rhs += M * hr;
+        A.diagonal().array() += 1e-9 * (A.trace() + 1e-9);
+        Ainv[i] = A.inverse();
+        Bm[i] = Bi;
+        ar[i] = ai;
+        S -= Bi.transpose() * Ainv[i] * Bi;
+        rhs -= Bi.transpose() * Ainv[i] * ai;
+      }
+      // The normal's prior, in the data's units: noise variance over the prior's variance.
+      S(4, 4) += prior_weight;
+      S(5, 5) += prior_weight;
+      rhs.segment<2>(4) -= prior_weight * st.tilt;
+      S_last = S;
+      bool accepted = false, converged = false;
+      for (int tries = 0; tries < 8 && !accepted; ++tries) {
+        MatG Sd = S;
+        Sd.diagonal() *= 1.0 + lambda;
+        Sd.diagonal().array() += 1e-12;
+        const VecG dth = Sd.ldlt().solve(rhs);
+        if (!dth.allFinite()) return std::nullopt;
+        State trial = st;
+        trial.C += dth.segment<3>(0);
+        trial.t = std::clamp(st.t + std::clamp(dth(3), -1.0, 1.0), 0.0, 4 * thickness_mm + 1.0);
+        trial.tilt += dth.segment<2>(4);
+        trial.logw = std::clamp(st.logw + std::clamp(dth(6), -0.3, 0.3), std::log(0.3), std::log(5.0));
+        trial.rho = std::clamp(st.rho + std::clamp(dth(7), -0.2, 0.2), 0.15, 0.85);
+        const Cross xt = crossings(trial.C, trial.t, trial.tilt, false);
+        if (!xt.ok) {
+          lambda *= 4;
+          continue;
+        }
+        // The levels are refitted exactly for the trial geometry (variable projection).
+        const double c = solve_levels(xt, std::exp(trial.logw), trial.rho, trial.lev) + prior_weight * trial.tilt.squaredNorm();
+        if (c < cost) {
+          converged = cost - c < 1e-9 * cost + 1e-12 || dth.segment<3>(0).norm() < 1e-8 * st.C.norm();
+          st = std::move(trial);
+          cost = c;
+          lambda = std::max(lambda / 3, 1e-7);
+          accepted = true;
+        } else {
+          lambda *= 4;
+        }
+      }
+      if (!accepted || converged) break;
+    }
+    if (round == 1) break;
+    // Profiles that the model does not explain (a scratch, a rivet edge across the line): out,
+    // then refit.
+    const Cross x = crossings(st.C, st.t, st.tilt, false);
+    const double w = std::exp(st.logw);
+    std::vector<double> prms(np, 0.0), kept;
+    for (std::size_t i = 0; i < np; ++i) {
+      if (!use[i]) continue;
+      double ss = 0;
+      for (int j = ps.lo; j <= ps.hi; ++j) {
+        const Basis q = basis(x, i, j, w);
+        const double r = sample(i, j) - (st.lev[i](0) + st.lev[i](1) * q.T * (st.rho + (1 - st.rho) * q.B));
+        ss += r * r;
+      }
+      prms[i] = std::sqrt(ss / static_cast<double>(per));
+      kept.push_back(prms[i]);
+    }
+    const double med = median(kept);
+    for (std::size_t i = 0; i < np; ++i)
+      if (use[i] && prms[i] > 3 * med + 0.5) use[i] = 0;
+    cost = solve_levels(x, w, st.rho, st.lev) + prior_weight * st.tilt.squaredNorm();
+  }
+
+  ProfileModelFit out;
+  out.C = st.C;
+  out.centre_u = (K * st.C).hnormalized();
+  std::size_t used = 0;
+  for (char c : use) used += c ? 1 : 0;
+  out.profiles = used;
+  const double dof = static_cast<double>(used * per) - static_cast<double>(2 * used + kG);
+  if (!(dof > 0) || !(st.C.z() > 0) || !st.C.allFinite()) return std::nullopt;
+  const double sigma2 = cost / dof;
+  out.rms = std::sqrt(sigma2);
+  const MatG cov = sigma2 * S_last.inverse();
+  Eigen::Matrix<double, 2, 3> Jc;
+  const double h = 1e-5 * st.C.norm();
+  for (int k = 0; k < 3; ++k) {
+    Eigen::Vector3d Cp = st.C;
+    Cp(k) += h;
+    Jc.col(k) = ((K * Cp).hnormalized() - out.centre_u) / h;
+  }
+  out.var = 0.5 * (Jc * cov.topLeftCorner<3, 3>() * Jc.transpose()).trace();
+  if (!std::isfinite(out.var)) return std::nullopt;
+  return out;
+}
+
 Fine refine(const Setup& s, const Candidate& c) {
   const DetectionOptions& opt = *s.opt;
   Fine out;
@@ -1038,6 +1496,7 @@ Fine refine(const Setup& s, const Candidate& c) {
   };
   Eigen::Vector2d centre_u = outer.fit.ellipse.centre;
   double var = centre_var(outer);
+  double sigma_scale = s.ring ? kSigmaScaleRing : kSigmaScaleHole;
   std::optional<HoleFit> hole;
   if (s.ring && used.size() >= 2) {
     // Ellipse centres of concentric circles: e_k = c + r_k^2 v to first order (the exact form is
@@ -1066,6 +1525,14 @@ Fine refine(const Setup& s, const Candidate& c) {
     centre_u = hole->centre_u;
     var = hole->var;
     d.perspective_corrected = true;
+    const auto prof = fit_hole_profiles(s, *hole, *opt.plane_normal_camera, s.radii[0], opt.target.plate_thickness_mm,
+                                  outer.width, 2.0);
+
+    if (prof && (prof->centre_u - centre_u).norm() < 2.0) {
+      centre_u = prof->centre_u;
+      var = prof->var;
+      sigma_scale = kSigmaScaleHoleProfile;
+    }
   } else if (opt.plane_normal_camera && opt.plane_normal_camera->allFinite() && opt.plane_normal_camera->norm() > 0.5) {
     // The circle's centre is the pole of the plane's line at infinity; its image is the pole of
     // the vanishing line l = K^-T n with respect to the image conic: c ~ C^-1 l.
@@ -1091,7 +1558,7 @@ Fine refine(const Setup& s, const Candidate& c) {
     for (std::size_t e : used)
       for (const auto& p : fits[e]->fit.inliers) d.edge_points_px.push_back(s.lens.distort(p));
   }
-  d.sigma_px = std::hypot((s.ring ? kSigmaScaleRing : kSigmaScaleHole) * std::sqrt(var), kSigmaFloorPx);
+  d.sigma_px = std::hypot(sigma_scale * std::sqrt(var), kSigmaFloorPx);
   // Quality: fraction of the profiles that gave an inlier edge, residual relative to 0.3 px,
   // and the edge strength relative to the minimum contrast's.
   const double found = static_cast<double>(outer.fit.inliers.size()) / static_cast<double>(std::max<std::size_t>(outer.rays, 1));

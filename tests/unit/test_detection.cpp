@@ -249,14 +249,14 @@ TEST(Detection, HoleAccuracyWithPlaneNormal) {
   }
   std::printf("HOLE (normal within 2 deg): RMS %.4f px, max %.4f px; uncorrected RMS %.4f px, max %.4f; per-axis RMS / mean sigma = %.2f\n",
               st.rms(), st.max, uncorrected.rms(), uncorrected.max, st.rms_axis() / st.mean_sigma());
-  // Achieved (3-D circle fit with one-sided trimming): 0.168 px RMS, 0.57 px max; median 0.022 px.
-  // Far from the 0.04 px RMS because of three near-frontal or heavily blurred frames:
-  // where the visible bore wall is about as narrow as the blur (near fronto-parallel views, also
-  // on the optical axis, where the bottom edge lies about 1 px inside the surface edge all round)
-  // the two edges merge and pull the edge inwards over half the contour, which a circle of free
-  // depth absorbs as a shift. Elsewhere the error is 0.006..0.05 px.
-  EXPECT_LE(st.rms(), 0.25);
-  EXPECT_LE(st.max, 0.7);
+  // Achieved (grey-level profile model after the 3-D circle fit): 0.056 px RMS, 0.197 px max;
+  // before it 0.168 / 0.57. The two worst are fronto-parallel frames (tilt 0, near the optical
+  // axis: 0.135 and 0.197 px), where the wall shows as a crescent of 0 to 2.4 px and the bore's
+  // depth and the normal's small error are hard to tell apart. Elsewhere 0.003..0.035 px.
+  EXPECT_LE(st.rms(), 0.08);
+  EXPECT_LE(st.max, 0.25);
+  // The reported sigma is honest within a factor 3 here (per-axis RMS over mean sigma).
+  EXPECT_LT(st.rms_axis() / st.mean_sigma(), 3.0);
 }
 
 TEST(Detection, SixteenBitFrame) {
