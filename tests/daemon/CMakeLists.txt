@@ -45,7 +45,7 @@ if(TARGET cellalignd AND TARGET cellalign-fake-camera AND TARGET cellalign-robot
     ${PROJECT_SOURCE_DIR}/daemon/cellalign/child_process.cpp)
   target_include_directories(cellalign_e2e_harness PUBLIC ${CMAKE_CURRENT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/daemon/cellalign)
   target_link_libraries(cellalign_e2e_harness PUBLIC cellalign_daemon cellalign_core cellalign_sim PkgConfig::E2E_MODBUS
-    Threads::Threads PRIVATE cellalign_warnings)
+    Threads::Threads GTest::gtest PRIVATE cellalign_warnings)
   target_compile_definitions(cellalign_e2e_harness PRIVATE
     CELLALIGN_BIN_DIR="${CMAKE_BINARY_DIR}/bin"
     CELLALIGN_E2E_CACHE="${CMAKE_CURRENT_BINARY_DIR}/e2e-cache"

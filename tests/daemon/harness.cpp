@@ -1,5 +1,7 @@
 #include "harness.hpp"
 
+#include <gtest/gtest.h>
+
 #include <arpa/inet.h>
 #include <fcntl.h>
 #include <ifaddrs.h>
@@ -350,6 +352,17 @@ OwnCell::~OwnCell() {
   daemon_.terminate();
   robot_.terminate();
   camera_.terminate();
+  // A failed test shows what the daemon said about it: its warnings and errors (a refused
+  // capture's detail, a link's loss), the last 40.
+  if (::testing::Test::HasFailure()) {
+    std::ifstream in(dir_ / "cellalignd.log");
+    std::vector<std::string> keep;
+    for (std::string line; std::getline(in, line);)
+      if (line.find(" warning ") != std::string::npos || line.find(" error ") != std::string::npos) keep.push_back(line);
+    const std::size_t from = keep.size() > 40 ? keep.size() - 40 : 0;
+    std::printf("---- cellalignd warnings and errors (%s) ----\n", (dir_ / "cellalignd.log").c_str());
+    for (std::size_t i = from; i < keep.size(); ++i) std::printf("%s\n", keep[i].c_str());
+  }
 }
 
 void OwnCell::start_daemon() {
