@@ -1017,7 +1017,7 @@ struct ProfileSet {
   std::vector<Eigen::Vector2d> p, d;  // line origin (on the first circle) and outward direction
   std::vector<double> I;              // samples, profile-major
   int lo = 0, hi = 0;                 // sample offsets lo..hi along each line
-  std::size_t per() const { return static_cast<std::size_t>(hi - lo + 1); }
+  std::size_t per() const { return static_cast<std::size_t>(hi - lo) + 1; }
 };
 
 // Where the line p + s d meets the conic Qu: the root nearest `near` (largest when `largest`).

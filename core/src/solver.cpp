@@ -456,6 +456,7 @@ std::vector<std::size_t> trim_by_paper_score(const std::vector<Prepared>& prep, 
     if (const std::size_t keep = kept_of(subset.size(), 4); keep < order.size()) order.resize(keep);
   } else {
     std::vector<std::size_t> points;
+    points.reserve(subset.size());
     for (std::size_t k : subset) points.push_back(prep[k].point);
     std::sort(points.begin(), points.end());
     points.erase(std::unique(points.begin(), points.end()), points.end());

@@ -120,6 +120,81 @@ double now_ms() {
 
 }  // namespace
 
+// Part markings as distractors: text drawn with a small stroke font (each glyph a few polylines
+// on a 4 x 6 grid, O and 0 as ellipses, the size of a hole or a ring), as scratches in the
+// target frame, mm.
+const char* glyph_strokes(char c) {
+  switch (c) {
+    case 'A': return "0,0 2,6 4,0|1,3 3,3";
+    case 'B': return "0,0 0,6 3,6 4,5 3,3 0,3|3,3 4,2 3,0 0,0";
+    case 'D': return "0,0 0,6 2.5,6 4,4.5 4,1.5 2.5,0 0,0";
+    case 'E': return "4,0 0,0 0,6 4,6|0,3 3,3";
+    case 'H': return "0,0 0,6|4,0 4,6|0,3 4,3";
+    case 'L': return "0,6 0,0 4,0";
+    case 'N': return "0,0 0,6 4,0 4,6";
+    case 'P': return "0,0 0,6 3,6 4,5 4,4 3,3 0,3";
+    case 'R': return "0,0 0,6 3,6 4,5 4,4 3,3 0,3|2,3 4,0";
+    case 'S': return "4,5 3,6 1,6 0,5 0,4 1,3 3,3 4,2 4,1 3,0 1,0 0,1";
+    case 'T': return "0,6 4,6|2,6 2,0";
+    case 'X': return "0,0 4,6|0,6 4,0";
+    case '1': return "1,5 2,6 2,0|1,0 3,0";
+    case '2': return "0,5 1,6 3,6 4,5 4,4 0,0 4,0";
+    case '3': return "0,6 4,6 2,3.5 3,3.5 4,2.5 4,1 3,0 1,0 0,1";
+    case '4': return "3,0 3,6 0,2 4,2";
+    case '5': return "4,6 0,6 0,3.5 3,3.5 4,2.5 4,1 3,0 0,0";
+    case '7': return "0,6 4,6 1.5,0";
+    case '8': return "1,3 0,4 0,5 1,6 3,6 4,5 4,4 3,3 1,3 0,2 0,1 1,0 3,0 4,1 4,2 3,3";
+    case '-': return "0.5,3 3.5,3";
+    case '/': return "0,0 4,6";
+    default: return "";
+  }
+}
+
+void add_text(RenderScene& scene, const std::string& text, Eigen::Vector2d origin, double height_mm, double angle_rad,
+              double stroke_mm, double grey) {
+  const double unit = height_mm / 6.0;
+  const Eigen::Rotation2Dd rot(angle_rad);
+  auto to_plate = [&](double gx, double gy, double pen) { return Eigen::Vector2d(origin + rot * (unit * Eigen::Vector2d(pen + gx, gy))); };
+  auto stroke = [&](const Eigen::Vector2d& a, const Eigen::Vector2d& b) {
+    RenderScene::Scratch sc;
+    sc.x0 = a.x();
+    sc.y0 = a.y();
+    sc.x1 = b.x();
+    sc.y1 = b.y();
+    sc.width = stroke_mm;
+    sc.grey = grey;
+    scene.scratches.push_back(sc);
+  };
+  double pen = 0;
+  for (char c : text) {
+    if (c == 'O' || c == '0') {
+      for (int k = 0; k < 20; ++k) {
+        const double a0 = 2 * 3.14159265358979 * k / 20, a1 = 2 * 3.14159265358979 * (k + 1) / 20;
+        stroke(to_plate(2 + 2 * std::cos(a0), 3 + 3 * std::sin(a0), pen), to_plate(2 + 2 * std::cos(a1), 3 + 3 * std::sin(a1), pen));
+      }
+    } else {
+      std::string g = glyph_strokes(c);
+      std::size_t start = 0;
+      while (start < g.size()) {
+        const std::size_t bar = g.find('|', start);
+        const std::string line = g.substr(start, bar == std::string::npos ? std::string::npos : bar - start);
+        std::vector<Eigen::Vector2d> pts;
+        std::size_t q = 0;
+        while (q < line.size()) {
+          const std::size_t sp = line.find(' ', q);
+          const std::string xy = line.substr(q, sp == std::string::npos ? std::string::npos : sp - q);
+          const std::size_t comma = xy.find(',');
+          pts.push_back(to_plate(std::stod(xy.substr(0, comma)), std::stod(xy.substr(comma + 1)), pen));
+          q = sp == std::string::npos ? line.size() : sp + 1;
+        }
+        for (std::size_t k = 1; k < pts.size(); ++k) stroke(pts[k - 1], pts[k]);
+        start = bar == std::string::npos ? g.size() : bar + 1;
+      }
+    }
+    pen += 6.0;
+  }
+}
+
 int main(int argc, char** argv) {
   int per_bin = 8, distractor_frames = 100, repeats = 1;
   double normal_error_deg = 2.0;
@@ -200,7 +275,8 @@ int main(int argc, char** argv) {
                   cont.str().c_str(), base.str().c_str());
     }
   }
-  // False detections: no target, distractors (scratches, rivet discs, holes of the wrong size).
+  // False detections: no target, distractors (scratches, rivet discs, holes of the wrong size,
+  // part-marking text).
   int false_ours = 0, false_cont = 0, false_base = 0;
   for (int i = 0; i < distractor_frames; ++i) {
     RenderScene scene = paper_hole_scene(220, 15 * U(rng), 360 * U(rng), Eigen::Vector2d(1200, 1000),
@@ -223,6 +299,15 @@ int main(int argc, char** argv) {
       s.width = 0.05 + 0.3 * U(rng);
       scene.scratches.push_back(s);
     }
+    // Part markings: one or two lines of text, 2 to 8 mm high (an O as large as the hole), dark
+    // ink or light etching, any orientation.
+    static const char* const kMarkings[] = {"P/N A320-5741", "LOT 0815", "SN 20461 RH", "D8-1073 O", "HOLE 05", "X-TRA 7"};
+    const int lines = 1 + static_cast<int>(2 * U(rng));
+    for (int k = 0; k < lines; ++k) {
+      const std::string text = kMarkings[static_cast<std::size_t>(6 * U(rng)) % 6];
+      add_text(scene, text, Eigen::Vector2d(-30 + 40 * U(rng), -22 + 44 * U(rng)), 2 + 6 * U(rng), 2 * 3.14159265358979 * U(rng),
+               0.15 + 0.45 * U(rng), U(rng) < 0.7 ? 40 : 220);
+    }
     const RenderedFrame f = render_frame(scene);
     DetectionOptions o;
     o.camera = scene.camera;
@@ -231,7 +316,7 @@ int main(int argc, char** argv) {
     if (baseline_contour(f.image, scene.camera.fx * 2.5 / 220.0)) ++false_cont;
     if (baseline_blob(f.image, scene.camera.fx * 2.5 / 220.0)) ++false_base;
   }
-  std::printf("False detections on %d frames with distractors only: ours %d, contour + fitEllipse %d, SimpleBlobDetector %d\n",
+  std::printf("False detections on %d frames with distractors only (scratches, discs of the wrong size, text): ours %d, contour + fitEllipse %d, SimpleBlobDetector %d\n",
               distractor_frames, false_ours, false_cont, false_base);
   std::sort(times.begin(), times.end());
   if (!times.empty())
