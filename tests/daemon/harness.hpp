@@ -207,10 +207,12 @@ class ExternalCell {
 };
 
 // The job of `cellalign cell`: NEW_JOB, every point `rounds` times (round robin), SOLVE.
-// No capture is retried: a refused one is counted in `refused`.
+// A CAPTURE that ends in CAPTURE_TIMEOUT is retried up to twice, as a PLC does (counted in
+// `retried`): one cause is still open (docs/daemon.md, "Camera link: what is known").
 struct JobRun {
   StateBlock after_solve;
   int refused = 0;
+  int retried = 0;
   std::vector<double> capture_ms;
   double solve_ms = 0;
 };
