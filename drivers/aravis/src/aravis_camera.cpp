@@ -496,15 +496,18 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
   const aravis::TriggerClocks trigger_clocks{static_cast<std::int64_t>(g_get_real_time()) * 1000,
                                              static_cast<std::int64_t>(monotonic_now_ns())};
   const HostTimeNs trigger_host_ns = trigger_clocks.monotonic_ns;
-  GError* gerr = nullptr;
-  arv_camera_software_trigger(c.camera, &gerr);
-  if (gerr) {
-    const std::string msg = c.description + ": TriggerSoftware failed: " + take_error(gerr);
+  // Sends TriggerSoftware; false (and r filled as link_lost) when the camera refuses it.
+  auto send_trigger = [&](const char* which) {
+    GError* gerr = nullptr;
+    arv_camera_software_trigger(c.camera, &gerr);
+    if (!gerr) return true;
+    const std::string msg = c.description + ": TriggerSoftware" + which + " failed: " + take_error(gerr);
     request_reconnect(c, msg, kLostDead);
     r.status = CaptureStatus::link_lost;
     r.reason = msg;
-    return r;
-  }
+    return false;
+  };
+  if (!send_trigger("")) return r;
 
   const auto triggered_at = std::chrono::steady_clock::now();
   const auto deadline = triggered_at + timeout;
@@ -524,14 +527,7 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     if (options.retrigger_after.count() > 0 && retriggers < options.max_retriggers && now >= next_retrigger &&
         received_packets(c.stream) == packets_at_trigger) {
       // Nothing at all has come since the trigger: no frame is on its way, trigger again.
-      arv_camera_software_trigger(c.camera, &gerr);
-      if (gerr) {
-        const std::string msg = c.description + ": TriggerSoftware (again) failed: " + take_error(gerr);
-        request_reconnect(c, msg, kLostDead);
-        r.status = CaptureStatus::link_lost;
-        r.reason = msg;
-        return r;
-      }
+      if (!send_trigger(" (again)")) return r;
       ++retriggers;
       triggers[static_cast<std::size_t>(retriggers)] = {static_cast<std::int64_t>(g_get_real_time()) * 1000,
                                                        static_cast<std::int64_t>(monotonic_now_ns())};
