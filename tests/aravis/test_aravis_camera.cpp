@@ -5,7 +5,14 @@
 // each other (or with any other suite that takes the same lock).
 #include <gtest/gtest.h>
 
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
 #include <time.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <thread>
 
 #include <chrono>
 #include <cstring>
@@ -261,6 +268,62 @@ TEST(AravisCamera, AFrameLostWholeIsTriggeredAgain) {
   const auto next = strict.capture(kFrameTimeout);
   ASSERT_EQ(next.status, CaptureStatus::ok) << next.reason;
   EXPECT_TRUE(same_pixels(next.frame.image, frames[1]));
+}
+
+// Stray loopback traffic while the stream is being built. A packet socket (used as root) takes
+// in every packet on every interface until its port filter is attached; the first one it takes
+// sets aravis' idea of the last frame id. The stray datagrams here look like a GVSP leader of
+// frame 65450, just above the fake's first ids (65401...), so a stream that took one in
+// discards the fake's frames as late (without the checks, every capture here times out with
+// "received 2506 packets, completed 0 frames, failed 0"). One every millisecond: about half the
+// stream builds take one in (the window is short), and a connection whose every build took one
+// is left to the capture's wedge watch. Every capture must deliver the frame. Rounds go on
+// until both have been seen a few times (at most 20).
+TEST(AravisCamera, StrayLoopbackTrafficWhileTheStreamIsBuiltDoesNotWedgeIt) {
+  t::TempDir dir("aravis-stray");
+  const auto frames = t::write_frames(dir.path(), 1, 2048, 1712, 8);  // the simulated cell's size
+  t::ChildProcess fake;
+  if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+
+  const int sender = socket(AF_INET, SOCK_DGRAM, 0);
+  ASSERT_GE(sender, 0);
+  sockaddr_in to{};
+  to.sin_family = AF_INET;
+  to.sin_port = htons(9);  // discard port: nothing listens, the packet socket sees it anyway
+  to.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  std::atomic<bool> stop{false};
+  std::thread noise([&] {
+    // status 0, block id 65450 (0xffaa), format 1 (leader), packet id 0.
+    const unsigned char leader[8] = {0x00, 0x00, 0xff, 0xaa, 0x01, 0x00, 0x00, 0x00};
+    while (!stop.load()) {
+      sendto(sender, leader, sizeof leader, 0, reinterpret_cast<const sockaddr*>(&to), sizeof to);
+      std::this_thread::sleep_for(1ms);
+    }
+  });
+  std::uint64_t rebuilt = 0;
+  for (int round = 0; round < 20 && (round < 5 || rebuilt < 3); ++round) {
+    auto o = loopback_options();
+    o.max_retriggers = 0;
+    AravisCamera cam(o);
+    ASSERT_TRUE(cam.open()) << cam.status().last_error;
+    if (cam.status().description.find("stream rebuilt") != std::string::npos) ++rebuilt;
+    const auto r = cam.capture(kFrameTimeout);
+    EXPECT_EQ(r.status, CaptureStatus::ok) << "round " << round << ": " << r.reason;
+    if (r.status == CaptureStatus::ok) {
+      EXPECT_TRUE(same_pixels(r.frame.image, frames[0]));
+    }
+    rebuilt += cam.status().stream_rebuilds;
+    std::printf("round %d: %s; rebuilt in capture %llu\n", round, cam.status().description.c_str(), static_cast<unsigned long long>(cam.status().stream_rebuilds));
+    cam.close();
+  }
+  stop.store(true);
+  noise.join();
+  close(sender);
+  // As root the packet socket is in use and the noise reaches it; without the privilege aravis
+  // uses a plain socket that never sees it.
+  if (geteuid() == 0) {
+    EXPECT_GT(rebuilt, 0u) << "the stray packets never reached a stream: the test did not test";
+  }
 }
 
 TEST(AravisCamera, RegionCutsFromTheServedImage) {

@@ -113,6 +113,8 @@ struct Connection {
   ArvPixelFormat pixel_format = ARV_PIXEL_FORMAT_MONO_8;
   std::string description;
   bool acquiring = false;
+  guint payload = 0;            // bytes per frame, as the camera reported it at connect
+  unsigned stream_rebuilds = 0;  // streams thrown away for stray packets (connect and capture)
   // The stream thread's id, from the stream callback's INIT event (runs on that thread).
   std::atomic<pid_t> stream_tid{0};
 };
@@ -175,11 +177,88 @@ struct AravisCamera::Impl {
   // Builds a connection; nullptr and `error` on failure. Runs on the control thread (open) or the
   // supervisor thread, never concurrently with another connect().
   std::unique_ptr<Connection> connect(std::string& error);
+  bool build_stream(Connection& c, std::string& error);
+  bool rebuild_stream(Connection& c, std::string& error);
   static void destroy(std::unique_ptr<Connection> c, bool camera_reachable) noexcept;
   static void reap(std::unique_ptr<Connection> c, bool camera_reachable, std::chrono::milliseconds wait) noexcept;
   void supervise();
   CaptureResult capture(std::chrono::milliseconds timeout);
 };
+
+// The stream of `c`, checked clean before acquisition starts. As root (or with CAP_NET_RAW)
+// aravis receives through a packet socket that takes in every packet on every interface from its
+// creation until its port filter is attached, some 25 ms later (the 32 MiB ring is built in
+// between). Whatever lands in the ring then is parsed as the stream's first packet, and its
+// bytes become aravis' "last frame id": frames whose id lies up to 100 below are then discarded
+// as late. Most strays are harmless, but a TCP SYN on loopback (MSS option 65495 read as an
+// extended frame id) wedges the stream for the fake camera's ids (65401 on). No camera packet is
+// due before AcquisitionStart, so a stream that has taken in any packet by then is rebuilt, up
+// to kCleanStreamAttempts times; the last one is kept (most strays are harmless), and a wedge
+// that shows in a capture rebuilds the stream there (rebuild_stream). A plain UDP socket would
+// avoid strays but loses packets of a 3.5 MB burst when its thread waits for a core.
+// Control thread (connect) or the capture caller holding conn_mutex (rebuild_stream).
+bool AravisCamera::Impl::build_stream(Connection& c, std::string& error) {
+  constexpr int kCleanStreamAttempts = 4;
+  for (int attempt = 1;; ++attempt) {
+    GError* gerr = nullptr;
+    c.stream_tid.store(0);
+    c.stream = arv_camera_create_stream(c.camera, &on_stream_event, &c.stream_tid, &gerr);
+    if (c.stream == nullptr) {
+      error = c.description + ": cannot create the stream: " + take_error(gerr);
+      return false;
+    }
+    for (int i = 0; i < options.stream_buffers; ++i)
+      arv_stream_push_buffer(c.stream, arv_buffer_new_allocate(c.payload));
+
+    // Start acquisition only once the stream thread can receive (thread_probe.hpp says why: a
+    // frame sent before is lost whole). Bounded: a slow or unreadable thread state delays open by
+    // at most the limit, and the capture's re-trigger covers a frame lost after all.
+    const auto limit = std::chrono::steady_clock::now() + options.stream_ready_limit;
+    while (c.stream_tid.load() == 0 && std::chrono::steady_clock::now() < limit)
+      std::this_thread::sleep_for(std::chrono::milliseconds(1));
+    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(limit - std::chrono::steady_clock::now());
+    const aravis::ThreadWait ready =
+        aravis::wait_until_thread_polls(c.stream_tid.load(), std::max(left, std::chrono::milliseconds(0)));
+    const bool confirmed = ready == aravis::ThreadWait::in_poll;
+    if (!ARV_IS_GV_DEVICE(c.device) || attempt >= kCleanStreamAttempts) {
+      if (!confirmed) c.description += ", stream readiness not confirmed";
+      return true;
+    }
+    // The ring hands over a partly filled block after its 5 ms retire timeout: give a stray
+    // taken in before the filter the time to reach the counter.
+    std::this_thread::sleep_for(std::chrono::milliseconds(30));
+    if (received_packets(c.stream) == 0) {
+      if (!confirmed) c.description += ", stream readiness not confirmed";
+      return true;
+    }
+    ++c.stream_rebuilds;
+    g_object_unref(c.stream);  // joins its thread
+    c.stream = nullptr;
+  }
+}
+
+// A stream that took packets without yielding a frame: stop, a new clean stream, start again.
+// Capture caller, holding conn_mutex. False (and `error`) when the camera refuses.
+bool AravisCamera::Impl::rebuild_stream(Connection& c, std::string& error) {
+  GError* gerr = nullptr;
+  arv_camera_stop_acquisition(c.camera, &gerr);
+  if (gerr) {
+    error = c.description + ": AcquisitionStop refused while rebuilding the stream: " + take_error(gerr);
+    return false;
+  }
+  c.acquiring = false;
+  g_object_unref(c.stream);
+  c.stream = nullptr;
+  ++c.stream_rebuilds;
+  if (!build_stream(c, error)) return false;
+  arv_camera_start_acquisition(c.camera, &gerr);
+  if (gerr) {
+    error = c.description + ": AcquisitionStart refused after rebuilding the stream: " + take_error(gerr);
+    return false;
+  }
+  c.acquiring = true;
+  return true;
+}
 
 std::unique_ptr<Connection> AravisCamera::Impl::connect(std::string& error) {
   GError* gerr = nullptr;
@@ -332,23 +411,14 @@ std::unique_ptr<Connection> AravisCamera::Impl::connect(std::string& error) {
     take_error(gerr);
   }
 
-  c->stream = arv_camera_create_stream(c->camera, &on_stream_event, &c->stream_tid, &gerr);
-  if (c->stream == nullptr) return fail(who + ": cannot create the stream: " + take_error(gerr));
-  for (int i = 0; i < options.stream_buffers; ++i)
-    arv_stream_push_buffer(c->stream, arv_buffer_new_allocate(payload));
-
-  // Start acquisition only once the stream thread can receive (thread_probe.hpp says why: a
-  // frame sent before is lost whole). Bounded: a slow or unreadable thread state delays open by
-  // at most the limit, and the capture's re-trigger covers a frame lost after all.
+  c->payload = payload;
   {
-    const auto limit = std::chrono::steady_clock::now() + options.stream_ready_limit;
-    while (c->stream_tid.load() == 0 && std::chrono::steady_clock::now() < limit)
-      std::this_thread::sleep_for(std::chrono::milliseconds(1));
-    const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(limit - std::chrono::steady_clock::now());
-    const aravis::ThreadWait ready =
-        aravis::wait_until_thread_polls(c->stream_tid.load(), std::max(left, std::chrono::milliseconds(0)));
-    if (ready != aravis::ThreadWait::in_poll) c->description += ", stream readiness not confirmed";
+    std::string why;
+    if (!build_stream(*c, why)) return fail(why);
   }
+  if (c->stream_rebuilds > 0)
+    c->description += ", stream rebuilt " + std::to_string(c->stream_rebuilds) + " time" +
+                      (c->stream_rebuilds == 1 ? "" : "s") + " (stray packets before its filter)";
 
   // G_CALLBACK is a C-style cast; the cast to GCallback (void(*)(void)) is the GLib idiom.
   c->control_lost_handler = g_signal_connect_data(
@@ -511,26 +581,69 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
 
   const auto triggered_at = std::chrono::steady_clock::now();
   const auto deadline = triggered_at + timeout;
-  const std::uint64_t packets_at_trigger = received_packets(c.stream);
+  std::uint64_t packets_at_trigger = received_packets(c.stream);
   guint64 completed_at_trigger = 0, failures_at_trigger = 0, underruns_at_trigger = 0;
   arv_stream_get_statistics(c.stream, &completed_at_trigger, &failures_at_trigger, &underruns_at_trigger);
   int retriggers = 0;
   auto next_retrigger = triggered_at + options.retrigger_after;
   // Every trigger sent, first one at [0]: a frame answers the last one sent before its first
-  // packet, and its host time is that trigger's (max_retriggers <= 10, checked).
-  std::array<aravis::TriggerClocks, 11> triggers{};
+  // packet, and its host time is that trigger's (max_retriggers <= 10, checked; one more after
+  // a stream rebuild).
+  std::array<aravis::TriggerClocks, 12> triggers{};
   triggers[0] = trigger_clocks;
+  std::size_t sent = 1;
+  // Wedge watch: packets that stop coming without the stream completing or failing a frame
+  // (aravis closes an unfinished frame as failed within its 100 ms frame retention).
+  std::uint64_t packets_seen = packets_at_trigger;
+  auto packets_changed_at = triggered_at;
+  bool stream_rebuilt = false;
+  constexpr auto kWedgeQuiet = std::chrono::milliseconds(500);
   for (;;) {
     const auto now = std::chrono::steady_clock::now();
     const auto left = std::chrono::duration_cast<std::chrono::microseconds>(deadline - now);
     if (left.count() <= 0) break;
+    if (const std::uint64_t pk = received_packets(c.stream); pk != packets_seen) {
+      packets_seen = pk;
+      packets_changed_at = now;
+    } else if (!stream_rebuilt && pk > packets_at_trigger && now - packets_changed_at >= kWedgeQuiet) {
+      guint64 done = 0, failed = 0, lacked = 0;
+      arv_stream_get_statistics(c.stream, &done, &failed, &lacked);
+      if (done == completed_at_trigger && failed == failures_at_trigger && lacked == underruns_at_trigger) {
+        // The stream took a frame's packets and discarded them (see build_stream): a new one.
+        std::string why;
+        if (!rebuild_stream(c, why)) {
+          request_reconnect(c, why, kLostAnswering);
+          r.status = CaptureStatus::link_lost;
+          r.reason = why;
+          return r;
+        }
+        stream_rebuilt = true;
+        {
+          std::lock_guard slock(status_mutex);
+          ++stat.stream_rebuilds;
+          stat.last_error = c.description + ": the stream took packets without yielding a frame; rebuilt it";
+        }
+        const aravis::TriggerClocks again{static_cast<std::int64_t>(g_get_real_time()) * 1000,
+                                          static_cast<std::int64_t>(monotonic_now_ns())};
+        if (!send_trigger(" (after the stream rebuild)")) return r;
+        triggers[sent++] = again;
+        packets_at_trigger = packets_seen = received_packets(c.stream);
+        arv_stream_get_statistics(c.stream, &completed_at_trigger, &failures_at_trigger, &underruns_at_trigger);
+        packets_changed_at = next_retrigger = std::chrono::steady_clock::now();
+        next_retrigger += options.retrigger_after;
+        continue;
+      }
+    }
     if (options.retrigger_after.count() > 0 && retriggers < options.max_retriggers && now >= next_retrigger &&
         received_packets(c.stream) == packets_at_trigger) {
-      // Nothing at all has come since the trigger: no frame is on its way, trigger again.
+      // Nothing at all has come since the trigger: no frame is on its way, trigger again. The
+      // clocks are read before the send, as for the first trigger: the camera can answer (and
+      // the stream stamp the frame's first packet) before the command's acknowledge is back.
+      const aravis::TriggerClocks again{static_cast<std::int64_t>(g_get_real_time()) * 1000,
+                                        static_cast<std::int64_t>(monotonic_now_ns())};
       if (!send_trigger(" (again)")) return r;
       ++retriggers;
-      triggers[static_cast<std::size_t>(retriggers)] = {static_cast<std::int64_t>(g_get_real_time()) * 1000,
-                                                       static_cast<std::int64_t>(monotonic_now_ns())};
+      triggers[sent++] = again;
       next_retrigger = now + options.retrigger_after;
       std::lock_guard slock(status_mutex);
       ++stat.retriggers;
@@ -626,9 +739,9 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     r.frame.frame_id = arv_buffer_get_frame_id(buf);
     r.frame.camera_timestamp_ns = arv_buffer_get_timestamp(buf);
     r.frame.host_time_ns = trigger_host_ns;
-    for (int k = retriggers; k > 0; --k) {
-      if (static_cast<std::int64_t>(arv_buffer_get_system_timestamp(buf)) >= triggers[static_cast<std::size_t>(k)].real_ns) {
-        r.frame.host_time_ns = triggers[static_cast<std::size_t>(k)].monotonic_ns;
+    for (std::size_t k = sent - 1; k > 0; --k) {
+      if (static_cast<std::int64_t>(arv_buffer_get_system_timestamp(buf)) >= triggers[k].real_ns) {
+        r.frame.host_time_ns = triggers[k].monotonic_ns;
         break;
       }
     }

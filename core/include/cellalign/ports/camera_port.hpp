@@ -60,6 +60,8 @@ struct CameraStatus {
   std::uint64_t frames_rejected = 0;  // incomplete, wrong size, wrong format
   std::uint64_t timeouts = 0;
   std::uint64_t retriggers = 0;       // triggers sent again because no packet answered the first
+  std::uint64_t stream_rebuilds = 0;  // receive streams replaced in a capture because they took packets
+                                      // without yielding a frame (the frame is then triggered again)
   std::uint64_t reconnects = 0;
   std::string last_error;
 };
