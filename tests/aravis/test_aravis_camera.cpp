@@ -275,10 +275,10 @@ TEST(AravisCamera, AFrameLostWholeIsTriggeredAgain) {
 // sets aravis' idea of the last frame id. The stray datagrams here look like a GVSP leader of
 // frame 65450, just above the fake's first ids (65401...), so a stream that took one in
 // discards the fake's frames as late (without the checks, every capture here times out with
-// "received 2506 packets, completed 0 frames, failed 0"). One every millisecond: about half the
-// stream builds take one in (the window is short), and a connection whose every build took one
-// is left to the capture's wedge watch. Every capture must deliver the frame. Rounds go on
-// until both have been seen a few times (at most 20).
+// "received 2506 packets, completed 0 frames, failed 0"). In a burst of one per millisecond
+// about half the stream builds take one in (the window is short, longer on a loaded machine),
+// and a connection whose every build took one is left to the capture's wedge watch. Every
+// capture must deliver the frame. Rounds go on until rebuilds were seen a few times (at most 20).
 TEST(AravisCamera, StrayLoopbackTrafficWhileTheStreamIsBuiltDoesNotWedgeIt) {
   t::TempDir dir("aravis-stray");
   const auto frames = t::write_frames(dir.path(), 1, 2048, 1712, 8);  // the simulated cell's size
@@ -295,8 +295,10 @@ TEST(AravisCamera, StrayLoopbackTrafficWhileTheStreamIsBuiltDoesNotWedgeIt) {
   std::thread noise([&] {
     // status 0, block id 65450 (0xffaa), format 1 (leader), packet id 0.
     const unsigned char leader[8] = {0x00, 0x00, 0xff, 0xaa, 0x01, 0x00, 0x00, 0x00};
-    while (!stop.load()) {
-      sendto(sender, leader, sizeof leader, 0, reinterpret_cast<const sockaddr*>(&to), sizeof to);
+    // Bursts: 600 ms of one stray per millisecond, then 600 ms of quiet, so that a connection
+    // built in a burst has its wedge found by the capture and rebuilt in a quiet spell.
+    for (int ms = 0; !stop.load(); ++ms) {
+      if (ms % 1200 < 600) sendto(sender, leader, sizeof leader, 0, reinterpret_cast<const sockaddr*>(&to), sizeof to);
       std::this_thread::sleep_for(1ms);
     }
   });

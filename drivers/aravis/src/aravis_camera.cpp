@@ -588,15 +588,16 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
   auto next_retrigger = triggered_at + options.retrigger_after;
   // Every trigger sent, first one at [0]: a frame answers the last one sent before its first
   // packet, and its host time is that trigger's (max_retriggers <= 10, checked; one more after
-  // a stream rebuild).
-  std::array<aravis::TriggerClocks, 12> triggers{};
+  // each stream rebuild).
+  constexpr int kMaxStreamRebuilds = 3;
+  std::array<aravis::TriggerClocks, 11 + kMaxStreamRebuilds> triggers{};
   triggers[0] = trigger_clocks;
   std::size_t sent = 1;
   // Wedge watch: packets that stop coming without the stream completing or failing a frame
   // (aravis closes an unfinished frame as failed within its 100 ms frame retention).
   std::uint64_t packets_seen = packets_at_trigger;
   auto packets_changed_at = triggered_at;
-  bool stream_rebuilt = false;
+  int stream_rebuilds = 0;
   constexpr auto kWedgeQuiet = std::chrono::milliseconds(500);
   for (;;) {
     const auto now = std::chrono::steady_clock::now();
@@ -605,7 +606,7 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     if (const std::uint64_t pk = received_packets(c.stream); pk != packets_seen) {
       packets_seen = pk;
       packets_changed_at = now;
-    } else if (!stream_rebuilt && pk > packets_at_trigger && now - packets_changed_at >= kWedgeQuiet) {
+    } else if (stream_rebuilds < kMaxStreamRebuilds && pk > packets_at_trigger && now - packets_changed_at >= kWedgeQuiet) {
       guint64 done = 0, failed = 0, lacked = 0;
       arv_stream_get_statistics(c.stream, &done, &failed, &lacked);
       if (done == completed_at_trigger && failed == failures_at_trigger && lacked == underruns_at_trigger) {
@@ -617,7 +618,7 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
           r.reason = why;
           return r;
         }
-        stream_rebuilt = true;
+        ++stream_rebuilds;
         {
           std::lock_guard slock(status_mutex);
           ++stat.stream_rebuilds;
