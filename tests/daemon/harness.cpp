@@ -475,12 +475,7 @@ JobRun run_whole_job(PlcClient& plc, std::uint16_t job_number, std::size_t point
     for (std::size_t p = 0; p < points; ++p) {
       if (cell != nullptr) cell->position(cell->observations_of_point(p).at(static_cast<std::size_t>(round)));
       const auto t0 = Clock::now();
-      StateBlock c = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(p + 1), 0, 20s);
-      for (int retry = 0; retry < 2 && c.code() == static_cast<std::uint16_t>(ResultCode::capture_timeout); ++retry) {
-        ++run.retried;
-        std::printf("capture of point %zu: CAPTURE_TIMEOUT, retried\n", p + 1);
-        c = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(p + 1), 0, 20s);
-      }
+      const StateBlock c = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(p + 1), 0, 20s);
       run.capture_ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
       if (c.code() != 0) ++run.refused;
     }

@@ -206,13 +206,11 @@ class ExternalCell {
   cli::ChildProcess cell_;
 };
 
-// The job of `cellalign cell`: NEW_JOB, every point `rounds` times (round robin), SOLVE.
-// A CAPTURE that ends in CAPTURE_TIMEOUT is retried up to twice, as a PLC does (counted in
-// `retried`): one cause is still open (docs/daemon.md, "Camera link: what is known").
+// The job of `cellalign cell`: NEW_JOB, every point `rounds` times (round robin), SOLVE. No
+// capture is retried: every code other than OK counts in `refused`.
 struct JobRun {
   StateBlock after_solve;
   int refused = 0;
-  int retried = 0;
   std::vector<double> capture_ms;
   double solve_ms = 0;
 };

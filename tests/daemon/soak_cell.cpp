@@ -179,7 +179,7 @@ int main(int argc, char** argv) {
     const auto& session = cell.frames().cell.session;
     const auto t_start = SteadyClock::now();
     const auto deadline = t_start + std::chrono::duration_cast<SteadyClock::duration>(std::chrono::duration<double>(args.seconds));
-    int jobs = 0, jobs_failed = 0, captures = 0, captures_refused = 0, captures_retried = 0;
+    int jobs = 0, jobs_failed = 0, captures = 0, captures_refused = 0;
     double worst_point_mm = 0;
     std::string first_failure;
     Resources after_warmup;
@@ -194,11 +194,6 @@ int main(int argc, char** argv) {
         cell.position(k);
         std::this_thread::sleep_for(250ms);  // settled: the stillness window (200 ms) is full
         s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(session.observations[k].point + 1), 0);
-        // As a PLC does: a capture that timed out is taken again (counted, at most twice).
-        for (int retry = 0; retry < 2 && s.code() == static_cast<std::uint16_t>(ResultCode::capture_timeout); ++retry) {
-          ++captures_retried;
-          s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(session.observations[k].point + 1), 0);
-        }
         ++captures;
         if (s.code() != 0) {
           ++captures_refused;
@@ -261,7 +256,6 @@ int main(int argc, char** argv) {
       return std::string(b);
     };
     line("jobs (failed)", std::to_string(jobs) + " (" + std::to_string(jobs_failed) + ")");
-    line("captures retried after CAPTURE_TIMEOUT", std::to_string(captures_retried));
     line("job time median (s)", num(percentile(job_s, 0.5), 1));
     line("worst locating point vs truth (mm)", num(worst_point_mm, 3));
     line("RSI cycles sent by the controller", std::to_string(rsi_sent));

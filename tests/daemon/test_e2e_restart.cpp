@@ -49,17 +49,10 @@ void expect_republished(const StateBlock& before, const StateBlock& after, bool 
   EXPECT_EQ(after.state(), before.state());
 }
 
-// One CAPTURE at the point's pose for that round, retried (as a PLC does) up to twice on
-// CAPTURE_TIMEOUT: one cause of such timeouts is still open (docs/daemon.md); these tests are
-// about what survives a restart. Any other code, or three timeouts in a row, fails.
+// One CAPTURE at the point's pose for that round; no retry, any code is what the test sees.
 StateBlock capture(OwnCell& cell, PlcClient& plc, std::size_t point, std::size_t round) {
   cell.position(cell.observations_of_point(point).at(round));
-  StateBlock s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
-  for (int retry = 1; retry <= 2 && s.code() == static_cast<std::uint16_t>(ResultCode::capture_timeout); ++retry) {
-    std::printf("capture of point %zu: retry %d after CAPTURE_TIMEOUT\n", point + 1, retry);
-    s = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
-  }
-  return s;
+  return plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(point + 1), 0, 20s);
 }
 
 // The first CAPTURE after a SIGKILL and restart: the camera was left acquiring towards the

@@ -349,10 +349,14 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
   }
 
   // 2. The frame.
-  const std::uint64_t retriggers_before = ports_.camera->status().retriggers;
+  const CameraStatus camera_before = ports_.camera->status();
   CaptureResult frame = ports_.camera->capture(std::chrono::milliseconds(static_cast<std::int64_t>(config_.camera.frame_timeout_ms)));
-  if (const std::uint64_t again = ports_.camera->status().retriggers - retriggers_before; again > 0)
+  const CameraStatus camera_after = ports_.camera->status();
+  if (const std::uint64_t again = camera_after.retriggers - camera_before.retriggers; again > 0)
     spdlog::warn("camera: nothing answered the trigger of point {}; triggered {} more time(s)", point, again);
+  if (const std::uint64_t rebuilt = camera_after.stream_rebuilds - camera_before.stream_rebuilds; rebuilt > 0)
+    spdlog::warn("camera: the receive stream took the frame of point {} without yielding it; rebuilt it {} time(s)",
+                 point, rebuilt);
   if (frame.status != CaptureStatus::ok)
     return refuse(code_of(frame.status), std::string("camera: ") + to_string(frame.status) + ": " + frame.reason);
   const HostTimeNs t_frame = frame.frame.host_time_ns;
