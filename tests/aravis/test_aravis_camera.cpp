@@ -252,19 +252,24 @@ TEST(AravisCamera, AFrameLostWholeIsTriggeredAgain) {
   EXPECT_LT(r.frame.host_time_ns - before, 300'000'000 + 1'000'000'000);
   EXPECT_EQ(cam.status().timeouts, 0u);
 
-  // Two frames lost and no re-trigger allowed: a timeout whose reason says nothing arrived.
+  // A lost frame and no re-trigger allowed: a timeout whose reason says nothing arrived.
   cam.close();
   auto so = loopback_options();
   so.max_retriggers = 0;
   AravisCamera strict(so);
   ASSERT_TRUE(strict.open()) << strict.status().last_error;
-  ASSERT_TRUE(fake.write_line("fault lose-next 1"));
-  ASSERT_EQ(fake.read_line(2s).value_or(""), "fault lose-next 1");
+  // Three frames to lose, not one: on a loaded machine the aravis fake can send more than one
+  // frame for a trigger (a TriggerSoftware write whose ack came late is sent again, and the fake
+  // executes both), and every frame it sends in this capture must be lost. Reset after.
+  ASSERT_TRUE(fake.write_line("fault lose-next 3"));
+  ASSERT_EQ(fake.read_line(2s).value_or(""), "fault lose-next 3");
   const auto lost = strict.capture(1500ms);
   EXPECT_EQ(lost.status, CaptureStatus::timeout);
   EXPECT_NE(lost.reason.find("0 re-triggers; meanwhile the stream received 0 packets"), std::string::npos) << lost.reason;
   EXPECT_EQ(strict.status().retriggers, 0u);
-  // The loss was one frame: the next capture is whole.
+  ASSERT_TRUE(fake.write_line("fault lose-next 0"));
+  ASSERT_EQ(fake.read_line(2s).value_or(""), "fault lose-next 0");
+  // Nothing is lost any more: the next capture is whole.
   const auto next = strict.capture(kFrameTimeout);
   ASSERT_EQ(next.status, CaptureStatus::ok) << next.reason;
   EXPECT_TRUE(same_pixels(next.frame.image, frames[1]));
