@@ -1153,26 +1153,21 @@ std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& 
       x.has2[i] = s2.has_value() ? 1 : 0;
       if (s2) x.s2[i] = *s2;
       if (!with_derivatives) continue;
-      for (int k = 0; k < 3; ++k) {
-        const auto a = line_conic(Qtp[static_cast<std::size_t>(k)], ps.p[i], ps.d[i], *s1, false);
-        x.ds1[i](k) = a ? (*a - *s1) / h : 0.0;
-        if (s2) {
-          const auto b = line_conic(Qbp[static_cast<std::size_t>(k)], ps.p[i], ps.d[i], *s2, true);
-          x.ds2[i](k) = b ? (*b - *s2) / h : 0.0;
-        }
+      // Forward difference of the crossing along profile i for a conic built from a stepped
+      // parameter; 0 when the stepped conic misses the profile.
+      auto step = [&](const auto& Q, double from, bool far, double by) {
+        const auto a = line_conic(Q, ps.p[i], ps.d[i], from, far);
+        return a ? (*a - from) / by : 0.0;
+      };
+      for (std::size_t k = 0; k < 3; ++k) {
+        x.ds1[i](static_cast<Eigen::Index>(k)) = step(Qtp[k], *s1, false, h);
+        if (s2) x.ds2[i](static_cast<Eigen::Index>(k)) = step(Qbp[k], *s2, true, h);
       }
-      for (int k = 0; k < 2; ++k) {
-        const auto a = line_conic(Qtn[static_cast<std::size_t>(k)], ps.p[i], ps.d[i], *s1, false);
-        x.dn1[i](k) = a ? (*a - *s1) / hn : 0.0;
-        if (s2) {
-          const auto b = line_conic(Qbn[static_cast<std::size_t>(k)], ps.p[i], ps.d[i], *s2, true);
-          x.dn2[i](k) = b ? (*b - *s2) / hn : 0.0;
-        }
+      for (std::size_t k = 0; k < 2; ++k) {
+        x.dn1[i](static_cast<Eigen::Index>(k)) = step(Qtn[k], *s1, false, hn);
+        if (s2) x.dn2[i](static_cast<Eigen::Index>(k)) = step(Qbn[k], *s2, true, hn);
       }
-      if (s2) {
-        const auto b = line_conic(Qbt, ps.p[i], ps.d[i], *s2, true);
-        x.dt2[i] = b ? (*b - *s2) / ht : 0.0;
-      }
+      if (s2) x.dt2[i] = step(Qbt, *s2, true, ht);
     }
     return x;
   };

@@ -114,7 +114,7 @@ struct Connection {
   std::string description;
   bool acquiring = false;
   guint payload = 0;            // bytes per frame, as the camera reported it at connect
-  unsigned stream_rebuilds = 0;  // streams thrown away for stray packets (connect and capture)
+  unsigned stream_rebuilds = 0;  // streams thrown away at connect for stray packets
   // The stream thread's id, from the stream callback's INIT event (runs on that thread).
   std::atomic<pid_t> stream_tid{0};
 };
@@ -219,16 +219,12 @@ bool AravisCamera::Impl::build_stream(Connection& c, std::string& error) {
     const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(limit - std::chrono::steady_clock::now());
     const aravis::ThreadWait ready =
         aravis::wait_until_thread_polls(c.stream_tid.load(), std::max(left, std::chrono::milliseconds(0)));
-    const bool confirmed = ready == aravis::ThreadWait::in_poll;
-    if (!ARV_IS_GV_DEVICE(c.device) || attempt >= kCleanStreamAttempts) {
-      if (!confirmed) c.description += ", stream readiness not confirmed";
-      return true;
-    }
+    const bool last = !ARV_IS_GV_DEVICE(c.device) || attempt >= kCleanStreamAttempts;
     // The ring hands over a partly filled block after its 5 ms retire timeout: give a stray
     // taken in before the filter the time to reach the counter.
-    std::this_thread::sleep_for(std::chrono::milliseconds(30));
-    if (received_packets(c.stream) == 0) {
-      if (!confirmed) c.description += ", stream readiness not confirmed";
+    if (!last) std::this_thread::sleep_for(std::chrono::milliseconds(30));
+    if (last || received_packets(c.stream) == 0) {
+      if (ready != aravis::ThreadWait::in_poll) c.description += ", stream readiness not confirmed";
       return true;
     }
     ++c.stream_rebuilds;
@@ -249,7 +245,6 @@ bool AravisCamera::Impl::rebuild_stream(Connection& c, std::string& error) {
   c.acquiring = false;
   g_object_unref(c.stream);
   c.stream = nullptr;
-  ++c.stream_rebuilds;
   if (!build_stream(c, error)) return false;
   arv_camera_start_acquisition(c.camera, &gerr);
   if (gerr) {
@@ -563,11 +558,17 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
   // Requeue whatever is waiting: a frame from an earlier timed-out trigger is not this one.
   while (ArvBuffer* stale = arv_stream_try_pop_buffer(c.stream)) arv_stream_push_buffer(c.stream, stale);
 
-  const aravis::TriggerClocks trigger_clocks{static_cast<std::int64_t>(g_get_real_time()) * 1000,
-                                             static_cast<std::int64_t>(monotonic_now_ns())};
-  const HostTimeNs trigger_host_ns = trigger_clocks.monotonic_ns;
-  // Sends TriggerSoftware; false (and r filled as link_lost) when the camera refuses it.
+  // Every trigger sent, first one at [0]: a frame answers the last one sent before its first
+  // packet, and its host time is that trigger's (max_retriggers <= 10, checked; one more after
+  // each stream rebuild).
+  constexpr int kMaxStreamRebuilds = 3;
+  std::array<aravis::TriggerClocks, 11 + kMaxStreamRebuilds> triggers{};
+  std::size_t sent = 0;
+  // Sends TriggerSoftware and records it; false (and r filled as link_lost) when the camera
+  // refuses it. The clocks are read before the send: the camera can answer (and the stream stamp
+  // the frame's first packet) before the command's acknowledge is back.
   auto send_trigger = [&](const char* which) {
+    triggers[sent++] = {static_cast<std::int64_t>(g_get_real_time()) * 1000, static_cast<std::int64_t>(monotonic_now_ns())};
     GError* gerr = nullptr;
     arv_camera_software_trigger(c.camera, &gerr);
     if (!gerr) return true;
@@ -578,6 +579,8 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     return false;
   };
   if (!send_trigger("")) return r;
+  const aravis::TriggerClocks trigger_clocks = triggers[0];
+  const HostTimeNs trigger_host_ns = trigger_clocks.monotonic_ns;
 
   const auto triggered_at = std::chrono::steady_clock::now();
   const auto deadline = triggered_at + timeout;
@@ -586,13 +589,6 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
   arv_stream_get_statistics(c.stream, &completed_at_trigger, &failures_at_trigger, &underruns_at_trigger);
   int retriggers = 0;
   auto next_retrigger = triggered_at + options.retrigger_after;
-  // Every trigger sent, first one at [0]: a frame answers the last one sent before its first
-  // packet, and its host time is that trigger's (max_retriggers <= 10, checked; one more after
-  // each stream rebuild).
-  constexpr int kMaxStreamRebuilds = 3;
-  std::array<aravis::TriggerClocks, 11 + kMaxStreamRebuilds> triggers{};
-  triggers[0] = trigger_clocks;
-  std::size_t sent = 1;
   // Wedge watch: packets that stop coming without the stream completing or failing a frame
   // (aravis closes an unfinished frame as failed within its 100 ms frame retention).
   std::uint64_t packets_seen = packets_at_trigger;
@@ -624,10 +620,7 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
           ++stat.stream_rebuilds;
           stat.last_error = c.description + ": the stream took packets without yielding a frame; rebuilt it";
         }
-        const aravis::TriggerClocks again{static_cast<std::int64_t>(g_get_real_time()) * 1000,
-                                          static_cast<std::int64_t>(monotonic_now_ns())};
         if (!send_trigger(" (after the stream rebuild)")) return r;
-        triggers[sent++] = again;
         packets_at_trigger = packets_seen = received_packets(c.stream);
         arv_stream_get_statistics(c.stream, &completed_at_trigger, &failures_at_trigger, &underruns_at_trigger);
         packets_changed_at = next_retrigger = std::chrono::steady_clock::now();
@@ -637,14 +630,9 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     }
     if (options.retrigger_after.count() > 0 && retriggers < options.max_retriggers && now >= next_retrigger &&
         received_packets(c.stream) == packets_at_trigger) {
-      // Nothing at all has come since the trigger: no frame is on its way, trigger again. The
-      // clocks are read before the send, as for the first trigger: the camera can answer (and
-      // the stream stamp the frame's first packet) before the command's acknowledge is back.
-      const aravis::TriggerClocks again{static_cast<std::int64_t>(g_get_real_time()) * 1000,
-                                        static_cast<std::int64_t>(monotonic_now_ns())};
+      // Nothing at all has come since the trigger: no frame is on its way, trigger again.
       if (!send_trigger(" (again)")) return r;
       ++retriggers;
-      triggers[sent++] = again;
       next_retrigger = now + options.retrigger_after;
       std::lock_guard slock(status_mutex);
       ++stat.retriggers;
