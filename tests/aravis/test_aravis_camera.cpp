@@ -193,6 +193,33 @@ TEST(AravisCamera, Mono16FramesArrive16BitExact) {
   }
 }
 
+// A recording's depth need not match the configured format: the fake serves an 8-bit file in
+// Mono16 as v << 8 and a 16-bit file in Mono8 as its high byte, v >> 8 (fake_camera_main.cpp).
+TEST(AravisCamera, FramesOfTheOtherDepthArriveScaledExactly) {
+  for (const int depth : {8, 16}) {
+    SCOPED_TRACE("recorded depth " + std::to_string(depth));
+    t::TempDir dir("aravis-frames-depth");
+    const auto frames = t::write_frames(dir.path(), 1, 320, 200, depth);
+    cv::Mat want;
+    if (depth == 8) {
+      frames[0].convertTo(want, CV_16U, 256.0);
+    } else {
+      want.create(frames[0].rows, frames[0].cols, CV_8U);
+      for (int y = 0; y < want.rows; ++y)
+        for (int x = 0; x < want.cols; ++x) want.at<std::uint8_t>(y, x) = static_cast<std::uint8_t>(frames[0].at<std::uint16_t>(y, x) >> 8);
+    }
+    t::ChildProcess fake;
+    if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+    auto o = loopback_options();
+    o.pixel_format = depth == 8 ? "Mono16" : "Mono8";
+    AravisCamera cam(o);
+    ASSERT_TRUE(cam.open()) << cam.status().last_error;
+    const auto r = cam.capture(kFrameTimeout);
+    ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;
+    EXPECT_TRUE(same_pixels(r.frame.image, want));
+  }
+}
+
 TEST(AravisCamera, RequestOrderServesTheFrameAskedForOnStdin) {
   t::TempDir dir("aravis-request");
   const auto frames = t::write_frames(dir.path(), 4, 256, 128, 8);

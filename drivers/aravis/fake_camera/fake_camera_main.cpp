@@ -48,6 +48,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <bit>
 #include <cerrno>
 #include <cstdint>
 #include <cstdio>
@@ -56,6 +57,7 @@
 #include <filesystem>
 #include <iostream>
 #include <mutex>
+#include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <string>
 #include <thread>
@@ -207,13 +209,20 @@ std::vector<Image> load_frames(const std::string& dir) {
     const std::size_t n = static_cast<std::size_t>(m.cols) * static_cast<std::size_t>(m.rows);
     img.px8.resize(n);
     img.px16.resize(n);
-    for (int y = 0; y < m.rows; ++y)
-      for (int x = 0; x < m.cols; ++x) {
-        const std::size_t k = static_cast<std::size_t>(y) * static_cast<std::size_t>(m.cols) + static_cast<std::size_t>(x);
-        const std::uint16_t v = img.sixteen ? m.at<std::uint16_t>(y, x) : static_cast<std::uint16_t>(m.at<std::uint8_t>(y, x) << 8);
-        img.px16[k] = v;
-        img.px8[k] = static_cast<std::uint8_t>(v >> 8);
-      }
+    // Whole-image OpenCV operations, exact: 8-bit v is served in Mono16 as v << 8 (v * 256 fits),
+    // 16-bit v in Mono8 as v >> 8, which is the high byte of each little-endian sample (channel 1
+    // of the same memory read as two 8-bit channels). A per-pixel loop here took ~20 s for 25
+    // full frames in a TSan build, where every access of our code is instrumented.
+    cv::Mat px8(m.rows, m.cols, CV_8UC1, img.px8.data());
+    cv::Mat px16(m.rows, m.cols, CV_16UC1, img.px16.data());
+    static_assert(std::endian::native == std::endian::little, "the high byte of a sample is its second byte");
+    if (img.sixteen) {
+      m.copyTo(px16);
+      cv::extractChannel(cv::Mat(m.rows, m.cols, CV_8UC2, m.data, m.step), px8, 1);
+    } else {
+      m.copyTo(px8);
+      m.convertTo(px16, CV_16U, 256.0);
+    }
     out.push_back(std::move(img));
   }
   return out;
