@@ -3,7 +3,13 @@
 // frames, false detections on frames with distractors only, and the median time per full frame.
 //
 // Usage: bench_detection [--per-bin N=8] [--distractors N=100] [--repeats N=1] [--normal-error-deg D=2]
-//                        [--kinds ring,hole] [--verbose (one line per frame)]
+//                        [--kinds ring,hole] [--good N=0] [--pairs N=0] [--verbose (one line per frame)]
+// --pairs N: N frames of each kind with a second target of the same kind in view, 8 to 30 mm
+// away on the plate (a second hole is a dark disc of the hole's size, without a bore wall):
+// every one should be refused as several_targets.
+// --good N: N more frames of each kind, drawn over the whole range the detector must accept
+// (distance 215..225 mm, tilt 0..30 deg in any direction, anywhere in the frame, blur 0.5..2 px,
+// noise 0..5 grey, uneven light), counting the good targets refused, by reason (issue: <= 1 %).
 // Holes get the plane normal rotated by exactly D degrees about a random axis (the daemon knows
 // it from the robot pose and a first solve, to about that).
 #include "cellalign/detection.hpp"
@@ -196,7 +202,7 @@ void add_text(RenderScene& scene, const std::string& text, Eigen::Vector2d origi
 }
 
 int main(int argc, char** argv) {
-  int per_bin = 8, distractor_frames = 100, repeats = 1;
+  int per_bin = 8, distractor_frames = 100, repeats = 1, good_frames = 0, pair_frames = 0;
   double normal_error_deg = 2.0;
   bool rings = true, holes = true, verbose = false;
   for (int i = 1; i < argc; ++i) {
@@ -205,6 +211,8 @@ int main(int argc, char** argv) {
     if (a == "--per-bin" && has) per_bin = std::max(1, std::atoi(argv[++i]));
     else if (a == "--distractors" && has) distractor_frames = std::max(0, std::atoi(argv[++i]));
     else if (a == "--repeats" && has) repeats = std::max(1, std::atoi(argv[++i]));
+    else if (a == "--good" && has) good_frames = std::max(0, std::atoi(argv[++i]));
+    else if (a == "--pairs" && has) pair_frames = std::max(0, std::atoi(argv[++i]));
     else if (a == "--normal-error-deg" && has) normal_error_deg = std::atof(argv[++i]);
     else if (a == "--verbose") verbose = true;
     else if (a == "--kinds" && has) {
@@ -213,7 +221,7 @@ int main(int argc, char** argv) {
       holes = k.find("hole") != std::string::npos;
     } else {
       std::fprintf(stderr, "usage: bench_detection [--per-bin N=8] [--distractors N=100] [--repeats N=1] "
-                           "[--normal-error-deg D=2] [--kinds ring,hole] [--verbose]\n");
+                           "[--normal-error-deg D=2] [--kinds ring,hole] [--good N=0] [--pairs N=0] [--verbose]\n");
       return 2;
     }
   }
@@ -275,6 +283,96 @@ int main(int argc, char** argv) {
                   cont.str().c_str(), base.str().c_str());
     }
   }
+  // Refusals of good targets over the whole accepted range (a refusal costs the operator a
+  // re-capture; the issue allows at most 1 %).
+  for (int kind = 0; kind < 2 && good_frames > 0; ++kind) {
+    if ((kind == 0 && !rings) || (kind == 1 && !holes)) continue;
+    std::vector<int> by_reason(static_cast<std::size_t>(DetectionStatus::bad_image) + 1, 0);
+    Acc good;
+    for (int i = 0; i < good_frames; ++i) {
+      const double distance = 215 + 10 * U(rng);
+      const double tilt = 30 * U(rng);
+      const Eigen::Vector2d c(250 + U(rng) * 1950, 250 + U(rng) * 1550);
+      const auto seed = static_cast<std::uint64_t>(20000 + 10000 * kind + i);
+      RenderScene scene = kind == 0 ? paper_ring_scene(distance, tilt, 360 * U(rng), c, seed)
+                                    : paper_hole_scene(distance, tilt, 360 * U(rng), c, seed);
+      scene.blur_sigma_px = 0.5 + 1.5 * U(rng);
+      scene.noise_grey = 5 * U(rng);
+      const RenderedFrame f = render_frame(scene);
+      DetectionOptions o;
+      o.camera = scene.camera;
+      o.target = scene.target;  // working distance stays the nominal 220 mm: the daemon's view
+      if (kind == 1) {
+        const Eigen::Vector3d n = plane_normal_in_camera(scene);
+        Eigen::Vector3d axis = n.cross(Eigen::Vector3d(U(rng) - 0.5, U(rng) - 0.5, U(rng) - 0.5)).normalized();
+        o.plane_normal_camera = Eigen::AngleAxisd(normal_error_deg * 3.14159265358979 / 180, axis) * n;
+      }
+      const DetectionReport r = detect_target(f.image.view(), o);
+      ++by_reason[static_cast<std::size_t>(r.status)];
+      if (r.ok()) good.add((r.targets[0].centre_px - f.true_centre_px).norm());
+      else if (verbose)
+        std::printf("  refused %s: distance %.1f tilt %.1f at %.0f,%.0f blur %.2f noise %.1f: %s\n", kind == 0 ? "ring" : "hole",
+                    distance, tilt, c.x(), c.y(), scene.blur_sigma_px, scene.noise_grey, to_string(r.status));
+    }
+    const int refused = good_frames - by_reason[static_cast<std::size_t>(DetectionStatus::ok)];
+    std::printf("Good %ss over the whole range: %d frames, refused %d (%.2f %%)", kind == 0 ? "ring" : "hole", good_frames, refused,
+                100.0 * refused / good_frames);
+    for (std::size_t k = 1; k < by_reason.size(); ++k)
+      if (by_reason[k] > 0) std::printf(", %s %d", to_string(static_cast<DetectionStatus>(k)), by_reason[k]);
+    std::printf("; centre error of the accepted RMS / max: %s\n", good.str().c_str());
+  }
+
+  // Two targets in view: the detector must not pick one (the daemon would image the wrong point).
+  for (int kind = 0; kind < 2 && pair_frames > 0; ++kind) {
+    if ((kind == 0 && !rings) || (kind == 1 && !holes)) continue;
+    std::vector<int> by_reason(static_cast<std::size_t>(DetectionStatus::bad_image) + 1, 0);
+    int drawn = 0;
+    for (int i = 0; drawn < pair_frames && i < 20 * pair_frames; ++i) {
+      const double tilt = 30 * U(rng);
+      const Eigen::Vector2d c(500 + U(rng) * 1450, 450 + U(rng) * 1150);
+      const auto seed = static_cast<std::uint64_t>(40000 + 10000 * kind + i);
+      RenderScene scene = kind == 0 ? paper_ring_scene(215 + 10 * U(rng), tilt, 360 * U(rng), c, seed)
+                                    : paper_hole_scene(215 + 10 * U(rng), tilt, 360 * U(rng), c, seed);
+      scene.blur_sigma_px = 0.5 + 1.5 * U(rng);
+      scene.noise_grey = 5 * U(rng);
+      const double dist = 8 + 22 * U(rng), dir = 2 * 3.14159265358979 * U(rng);
+      const Eigen::Vector3d second_target(dist * std::cos(dir), dist * std::sin(dir), 0);
+      const auto second_px = project(scene.camera, scene.camera_from_target * second_target);
+      // The second target must lie whole inside the frame, or it is a border case, not a pair.
+      const double margin = 250;
+      if (!second_px || second_px->x() < margin || second_px->y() < margin || second_px->x() > scene.camera.width - margin ||
+          second_px->y() > scene.camera.height - margin)
+        continue;
+      // Circles are painted last-first: outermost first, so the inner ones lie on top.
+      const auto& radii = scene.target.edge_radii_mm;
+      for (std::size_t k = 0; k < radii.size(); ++k) {
+        RenderScene::Circle ci;
+        ci.x = second_target.x();
+        ci.y = second_target.y();
+        ci.radius = radii[k];
+        ci.grey = k % 2 == 0 ? scene.target_dark_grey : scene.target_light_grey;
+        scene.distractor_circles.push_back(ci);
+      }
+      const RenderedFrame f = render_frame(scene);
+      DetectionOptions o;
+      o.camera = scene.camera;
+      o.target = scene.target;
+      if (kind == 1) o.plane_normal_camera = plane_normal_in_camera(scene);
+      const DetectionReport r = detect_target(f.image.view(), o);
+      ++by_reason[static_cast<std::size_t>(r.status)];
+      ++drawn;
+      if (verbose && r.status != DetectionStatus::several_targets)
+        std::printf("  pair of %ss at %.0f,%.0f and %.0f,%.0f, tilt %.1f: %s\n", kind == 0 ? "ring" : "hole", c.x(), c.y(),
+                    second_px->x(), second_px->y(), tilt, to_string(r.status));
+    }
+    std::printf("Two %ss in view: %d frames, several_targets %d", kind == 0 ? "ring" : "hole", drawn,
+                by_reason[static_cast<std::size_t>(DetectionStatus::several_targets)]);
+    for (std::size_t k = 0; k < by_reason.size(); ++k)
+      if (by_reason[k] > 0 && k != static_cast<std::size_t>(DetectionStatus::several_targets))
+        std::printf(", %s %d", to_string(static_cast<DetectionStatus>(k)), by_reason[k]);
+    std::printf("\n");
+  }
+
   // False detections: no target, distractors (scratches, rivet discs, holes of the wrong size,
   // part-marking text).
   int false_ours = 0, false_cont = 0, false_base = 0;
