@@ -18,7 +18,7 @@ CellGeometry paper_cell_geometry() {
                             {347.762, -1452.732, 979.239}, {679.321, -1421.106, 932.490},
                             {349.300, -1456.201, 1395.856}, {693.631, -1429.199, 1404.292}};
   for (int i = 0; i < 6; ++i)
-    g.points.push_back({"P" + std::to_string(i + 1), Eigen::Vector3d(pts[i][0], pts[i][1], pts[i][2])});
+    g.points.push_back({"P" + std::to_string(i + 1), Eigen::Vector3d(pts[i][0], pts[i][1], pts[i][2]), std::nullopt});
 
   // Table 4 (pose 6 with y = -1338.22: the paper prints the sign wrong).
   g.nominal_flange_poses = {{1059.33, -1170.31, 1173.08, -2.21, -1.85, 87.64},
@@ -202,7 +202,34 @@ CellGeometry parse_cell_geometry(const nlohmann::json& doc) {
   return g;
 }
 
-RenderScene render_scene_for_observation(const SimulatedCell& cell, std::size_t k, const TargetModel& target) {
+namespace {
+
+// target_normal_in_workpiece in the base frame. point < the number of points (checked by callers).
+Eigen::Vector3d target_normal_in_base(const SimulatedCell& cell, std::size_t point, double tilt_deg) {
+  const Session& s = cell.session;
+  // The target faces the camera of the point's first (nominal) image, as an operator aims the
+  // camera square at a target, tilted by tilt_deg (a real surface is never exactly square to the
+  // tool): with the default 8 degrees and the 3 to 6 degree variation of further images, every
+  // view is within about 15 degrees of the target normal. The first image of point i is
+  // observation i.
+  const Transform nominal_camera_from_base = s.camera_from_flange * cell.true_base_from_flange[point].inverse();
+  const Eigen::Vector3d axis_base = nominal_camera_from_base.linear().transpose() * Eigen::Vector3d::UnitZ();
+  Eigen::Vector3d n = -axis_base;
+  const Eigen::Vector3d tilt_axis =
+      Eigen::AngleAxisd(static_cast<double>(point), n).toRotationMatrix() * n.unitOrthogonal();
+  return Eigen::AngleAxisd(deg_to_rad(tilt_deg), tilt_axis).toRotationMatrix() * n;
+}
+
+}  // namespace
+
+Eigen::Vector3d target_normal_in_workpiece(const SimulatedCell& cell, std::size_t point, double tilt_deg) {
+  if (point >= cell.session.points.size() || point >= cell.true_base_from_flange.size())
+    throw std::out_of_range("target_normal_in_workpiece: no point " + std::to_string(point));
+  return cell.base_from_workpiece.linear().transpose() * target_normal_in_base(cell, point, tilt_deg);
+}
+
+RenderScene render_scene_for_observation(const SimulatedCell& cell, std::size_t k, const TargetModel& target,
+                                         double tilt_deg) {
   const Session& s = cell.session;
   if (k >= s.observations.size()) throw std::out_of_range("render_scene_for_observation: no observation " + std::to_string(k));
   // The true point of this observation (a swapped label does not move the physical target).
@@ -214,16 +241,7 @@ RenderScene render_scene_for_observation(const SimulatedCell& cell, std::size_t 
     if (px && (*px - truth).norm() < 1e-6) point = i;
   }
   const Eigen::Vector3d x = cell.base_from_workpiece * s.points[point].xyz;
-  // The target faces the camera of the point's first (nominal) image, as an operator aims the
-  // camera square at a target, tilted by a fixed 8 degrees per point (a real surface is never
-  // exactly square to the tool): with the 3 to 6 degree variation of further images, every view
-  // is within about 15 degrees of the target normal. The first image of point i is observation i.
-  const Transform nominal_camera_from_base = s.camera_from_flange * cell.true_base_from_flange[point].inverse();
-  const Eigen::Vector3d axis_base = nominal_camera_from_base.linear().transpose() * Eigen::Vector3d::UnitZ();
-  Eigen::Vector3d n = -axis_base;
-  const Eigen::Vector3d tilt_axis =
-      Eigen::AngleAxisd(static_cast<double>(point), n).toRotationMatrix() * n.unitOrthogonal();
-  n = Eigen::AngleAxisd(deg_to_rad(8.0), tilt_axis).toRotationMatrix() * n;
+  Eigen::Vector3d n = target_normal_in_base(cell, point, tilt_deg);
   if (n.dot(camera_from_base.inverse().translation() - x) < 0) n = -n;
   Eigen::Matrix3d r;
   r.col(2) = n;

@@ -662,7 +662,7 @@ namespace {
 
 Session block_session() {
   Session s;
-  s.points.push_back({"P", Eigen::Vector3d::Zero()});
+  s.points.push_back({"P", Eigen::Vector3d::Zero(), std::nullopt});
   return s;
 }
 

@@ -472,6 +472,14 @@ void parse_points(const json& document, Session& session) {
     }
     constexpr std::string_view xyz_what = "[x, y, z] (3 numbers, mm)";
     p.xyz = fixed_vector<3>(required_member(point, ppath, "xyz", xyz_what), member_path(ppath, "xyz"), xyz_what);
+    if (const json* normal = find_member(point, "normal")) {
+      const std::string npath = member_path(ppath, "normal");
+      constexpr std::string_view nwhat = "a non-zero surface normal [x, y, z] (workpiece frame)";
+      const Eigen::Vector3d n = fixed_vector<3>(*normal, npath, nwhat);
+      const double norm = n.norm();
+      if (!(norm > 1e-12) || !std::isfinite(norm)) fail_expected(npath, nwhat, *normal);
+      p.normal = std::abs(norm - 1.0) <= kUnitNormSlack ? n : Eigen::Vector3d(n / norm);
+    }
     session.points.push_back(std::move(p));
   }
 }
@@ -788,7 +796,9 @@ json session_to_json(const Session& session) {
 
   json points = json::array();
   for (const LocatingPoint& p : session.points) {
-    points.push_back({{"id", p.id}, {"xyz", vector_to_json(p.xyz)}});
+    json point = {{"id", p.id}, {"xyz", vector_to_json(p.xyz)}};
+    if (p.normal) point["normal"] = vector_to_json(*p.normal);
+    points.push_back(std::move(point));
   }
   doc["locating_points"] = std::move(points);
 

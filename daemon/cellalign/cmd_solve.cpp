@@ -2,6 +2,7 @@
 #include "files.hpp"
 
 #include "cellalign/detection.hpp"
+#include "cellalign/hole_correction.hpp"
 #include "cellalign/target_json.hpp"
 #include "cellalign/session.hpp"
 
@@ -175,7 +176,45 @@ int run_solve(const SolveArgs& a) {
     options.points_of_interest.emplace_back(a.poi[i], a.poi[i + 1], a.poi[i + 2]);
   }
 
-  const SolveReport report = solve_workpiece_pose(problem, options);
+  SolveReport report = solve_workpiece_pose(problem, options);
+  // Drilled holes with surface normals in the session: detect the images again with each
+  // capture's plate normal from this first solve, then solve once more (hole_correction.hpp).
+  nlohmann::json hole_correction;
+  if (report.ok()) {
+    try {
+      const DetectionOptions detection = detection_options_from_session(session);
+      if (hole_correction_applies(session, detection)) {
+        const std::filesystem::path dir = std::filesystem::path(a.session).parent_path();
+        const ObservationImage image_of = [&](std::size_t k) -> std::optional<GreyImage> {
+          const Observation& o = session.observations[k];
+          if (!o.image) return std::nullopt;
+          try {
+            return read_grey_image(dir / *o.image);
+          } catch (const std::exception&) {
+            return std::nullopt;  // counted as no_image, named in the result
+          }
+        };
+        HoleCorrectionOptions hc_options;
+        hc_options.detection = detection;
+        const HoleCorrectionReport hc = correct_hole_centres(session, problem, report.base_from_workpiece, hc_options, image_of);
+        hole_correction = hole_correction_to_json(hc);
+        if (hc.corrected > 0) {
+          const std::vector<std::string> set_aside = [&] {
+            std::vector<std::string> r;
+            for (const SolveObservation& o : problem.observations) r.push_back(o.set_aside_reason);
+            return r;
+          }();
+          problem = solve_problem_from_session(session);
+          for (std::size_t k = 0; k < set_aside.size() && k < problem.observations.size(); ++k)
+            if (!set_aside[k].empty()) problem.observations[k].set_aside_reason = set_aside[k];
+          report = solve_workpiece_pose(problem, options);
+        }
+      }
+    } catch (const std::exception& e) {
+      std::cerr << "cellalign solve: " << a.session << ": " << e.what() << "\n";
+      return kExitBadInput;
+    }
+  }
   std::optional<TruthComparison> cmp;
   if (!a.truth.empty() && report.ok()) {
     try {
@@ -194,6 +233,7 @@ int run_solve(const SolveArgs& a) {
     return report.status == SolveStatus::invalid_input ? kExitBadInput : kExitSolveFailed;
   }
   nlohmann::json doc = result_to_json(report, problem);
+  if (!hole_correction.is_null()) doc["hole_correction"] = hole_correction;
   if (cmp) {
     doc["ground_truth"] = {{"rotation_error_deg", cmp->rotation_deg},
                            {"translation_error_mm", cmp->translation_mm},
@@ -212,6 +252,15 @@ int run_solve(const SolveArgs& a) {
     std::cout << doc.dump(2) << "\n";
   } else {
     print_human(report, problem, std::cout);
+    if (!hole_correction.is_null()) {
+      char line[200];
+      std::snprintf(line, sizeof line,
+                    "  hole centres corrected for perspective (plate normals from a first solve): %zu of %zu, largest shift "
+                    "%.3f px\n",
+                    hole_correction["corrected"].get<std::size_t>(), session.observations.size(),
+                    hole_correction["max_shift_px"].get<double>());
+      std::cout << line;
+    }
     if (cmp) {
       char line[200];
       std::snprintf(line, sizeof line,

@@ -781,6 +781,36 @@ TEST(SessionRail, Errors) {
   EXPECT_TRUE(SessionFailsAt(doc, "robot.external_axis", {"expected an object", "got \"linear_rail\""}));
 }
 
+TEST(SessionPointNormal, ParsesNormalizesAndRoundTrips) {
+  json doc = full_session();
+  doc["locating_points"][0]["normal"] = {0.0, 0.0, 2.0};
+  doc["locating_points"][1]["normal"] = {0.0, 0.6, -0.8};
+  const Session s = cellalign::parse_session(doc);
+  ASSERT_TRUE(s.points[0].normal.has_value());
+  EXPECT_TRUE(*s.points[0].normal == Eigen::Vector3d::UnitZ());
+  // Already unit: kept exactly (to the last bit of the round trip).
+  EXPECT_TRUE(*s.points[1].normal == Eigen::Vector3d(0.0, 0.6, -0.8));
+  for (std::size_t i = 2; i < s.points.size(); ++i) EXPECT_FALSE(s.points[i].normal.has_value()) << i;
+  const Session back = cellalign::parse_session_text(cellalign::session_to_json(s).dump());
+  for (std::size_t i = 0; i < s.points.size(); ++i) {
+    ASSERT_EQ(back.points[i].normal.has_value(), s.points[i].normal.has_value()) << i;
+    if (s.points[i].normal) {
+      EXPECT_TRUE(*back.points[i].normal == *s.points[i].normal) << i;
+    }
+  }
+  EXPECT_FALSE(cellalign::session_to_json(s).at("locating_points").at(2).contains("normal"));
+}
+
+TEST(SessionPointNormal, Errors) {
+  json doc = full_session();
+  doc["locating_points"][1]["normal"] = {0.0, 0.0, 0.0};
+  EXPECT_TRUE(SessionFailsAt(doc, "locating_points[1].normal", {"non-zero", "got [0.0,0.0,0.0]"}));
+  doc["locating_points"][1]["normal"] = {0.0, 1.0};
+  EXPECT_TRUE(SessionFailsAt(doc, "locating_points[1].normal", {"[x, y, z]", "got [0.0,1.0]"}));
+  doc["locating_points"][1]["normal"] = "up";
+  EXPECT_TRUE(SessionFailsAt(doc, "locating_points[1].normal", {"got \"up\""}));
+}
+
 // ---------------------------------------------------------------------------------------------
 // Text
 

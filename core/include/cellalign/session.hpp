@@ -37,6 +37,9 @@ inline constexpr std::size_t kMaxObservations = 100000;
 struct LocatingPoint {
   std::string id;
   Eigen::Vector3d xyz = Eigen::Vector3d::Zero();  // workpiece frame, mm
+  // Optional extension: the surface normal at the point (workpiece frame, unit; either side).
+  // Drilled holes are corrected for perspective from it after a first solve (hole_correction.hpp).
+  std::optional<Eigen::Vector3d> normal;
 };
 
 // Optional extension: a robot on a linear rail (external axis E1). The solve then works in the

@@ -71,9 +71,13 @@ SimulatedCell simulate_cell(const CellGeometry& geometry, const SimulationOption
 CellGeometry parse_cell_geometry(const nlohmann::json& document);
 
 // The scene the camera of observation k truly sees (true flange pose): the target of its
-// locating point, facing the camera of the point's first image with a fixed 8 degree tilt. Render
-// it with render_frame; its true centre is cell.true_pixel[k]. Throws std::out_of_range for a bad k.
-RenderScene render_scene_for_observation(const SimulatedCell& cell, std::size_t k, const TargetModel& target);
+// locating point, facing the camera of the point's first image, tilted by tilt_deg. Render it
+// with render_frame; its true centre is cell.true_pixel[k]. Throws std::out_of_range for a bad k.
+RenderScene render_scene_for_observation(const SimulatedCell& cell, std::size_t k, const TargetModel& target,
+                                         double tilt_deg = 8.0);
+// The surface normal of locating point `point` in those scenes (workpiece frame, unit; the side
+// is not fixed): what a cell file gives as locating_points[i].normal. Throws std::out_of_range.
+Eigen::Vector3d target_normal_in_workpiece(const SimulatedCell& cell, std::size_t point, double tilt_deg = 8.0);
 
 // Ground truth as JSON (written beside the simulated session). Throws only std::bad_alloc.
 nlohmann::json simulation_truth_to_json(const SimulatedCell& cell);

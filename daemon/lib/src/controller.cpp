@@ -11,7 +11,9 @@
 #include <spdlog/spdlog.h>
 
 #include "cellalign/daemon/report.hpp"
+#include "cellalign/daemon/files.hpp"
 #include "cellalign/detection.hpp"
+#include "cellalign/hole_correction.hpp"
 #include "cellalign/pose_log.hpp"
 #include "cellalign/session.hpp"
 #include "cellalign/solver.hpp"
@@ -457,9 +459,44 @@ ResultCode CellController::do_solve(const Pending&, std::string& detail) {
   Session session = parse_session(job_session_document(config_, next));
   SolveProblem problem = solve_problem_from_session(session);
   // The solve uses the exact poses and pixels held (the session's copies are the same doubles).
-  const SolveReport report = solve_workpiece_pose(problem, config_.solver);
+  SolveReport report = solve_workpiece_pose(problem, config_.solver);
   const std::uint32_t serial = next.job_serial();
+  // Drilled holes: the first solve gives each capture's plate normal (from the cell file's
+  // surface normals); the stored frames are detected again with it and solved once more.
+  json hole_correction;
+  if (report.ok() && hole_correction_applies(session, config_.detection)) {
+    const std::filesystem::path job_dir = store_.job_directory(serial);
+    const std::vector<JobCapture>& captures = next.captures();
+    const ObservationImage image_of = [&](std::size_t k) -> std::optional<GreyImage> {
+      if (k >= captures.size()) return std::nullopt;
+      try {
+        return files::read_grey_image(job_dir / captures[k].frame_file);
+      } catch (const std::exception&) {
+        return std::nullopt;  // counted as no_image, named in the result
+      }
+    };
+    HoleCorrectionOptions hc_options;
+    hc_options.detection = config_.detection;
+    const HoleCorrectionReport hc = correct_hole_centres(session, problem, report.base_from_workpiece, hc_options, image_of);
+    hole_correction = hole_correction_to_json(hc);
+    if (hc.corrected > 0) {
+      problem = solve_problem_from_session(session);
+      report = solve_workpiece_pose(problem, config_.solver);
+      // The job's session then holds the centres the published result was solved from, so an
+      // offline `cellalign solve` of it gives the same answer.
+      const std::string error = store_.write_text(serial, "session.json", session_to_json(session).dump(1)).error;
+      if (!error.empty()) {
+        detail = "cannot persist the corrected session: " + error;
+        std::lock_guard lock(mutex_);
+        machine_.finish_solve(ResultCode::storage_failed, std::nullopt);
+        return ResultCode::storage_failed;
+      }
+    }
+    spdlog::info("solve: hole centres corrected for perspective in {} of {} captures (largest shift {:.3f} px)", hc.corrected,
+                 session.observations.size(), hc.max_shift_px);
+  }
   json result = result_to_json(report, problem);
+  if (!hole_correction.is_null()) result["hole_correction"] = hole_correction;
   std::optional<JobResult> published;
   ResultCode code = code_of(report.status);
   if (report.ok()) {
