@@ -13,6 +13,7 @@ const char* to_string(HoleCorrectionOutcome outcome) noexcept {
     case HoleCorrectionOutcome::no_pixel: return "no_pixel";
     case HoleCorrectionOutcome::no_image: return "no_image";
     case HoleCorrectionOutcome::refused: return "refused";
+    case HoleCorrectionOutcome::not_a_hole: return "not_a_hole";
   }
   return "unknown";
 }
@@ -48,12 +49,13 @@ HoleCorrectionReport correct_hole_centres(Session& session, const SolveProblem& 
                                           const ObservationImage& image_of) {
   HoleCorrectionReport report;
   const std::size_t n = session.observations.size();
-  report.outcomes.assign(n, HoleCorrectionOutcome::no_normal);
-  report.reasons.assign(n, std::string());
   if (options.detection.target.kind != TargetModel::Kind::hole) {
-    std::fill(report.reasons.begin(), report.reasons.end(), "the target is not a drilled hole");
+    report.outcomes.assign(n, HoleCorrectionOutcome::not_a_hole);
+    report.reasons.assign(n, "the target is not a drilled hole");
     return report;
   }
+  report.outcomes.assign(n, HoleCorrectionOutcome::no_normal);
+  report.reasons.assign(n, std::string());
   for (std::size_t k = 0; k < n; ++k) {
     Observation& o = session.observations[k];
     auto outcome = [&](HoleCorrectionOutcome what, std::string why) {

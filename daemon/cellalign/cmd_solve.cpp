@@ -143,13 +143,20 @@ void print_human(const SolveReport& r, const SolveProblem& problem, std::ostream
 int run_solve(const SolveArgs& a) {
   Session session;
   SolveProblem problem;
+  const std::filesystem::path dir = std::filesystem::path(a.session).parent_path();
+  std::vector<std::string> refused;
+  // The solve problem of the session, with the detector's reasons for what it refused. Throws
+  // FormatError (solve_problem_from_session).
+  const auto problem_of_session = [&] {
+    SolveProblem p = solve_problem_from_session(session);
+    for (std::size_t k = 0; k < refused.size() && k < p.observations.size(); ++k)
+      if (!refused[k].empty()) p.observations[k].set_aside_reason = refused[k];
+    return p;
+  };
   try {
     session = parse_session_text(read_file_bounded(a.session));
-    const std::filesystem::path dir = std::filesystem::path(a.session).parent_path();
-    const std::vector<std::string> refused = detect_missing_pixels(session, dir);
-    problem = solve_problem_from_session(session);
-    for (std::size_t k = 0; k < refused.size(); ++k)
-      if (!refused[k].empty()) problem.observations[k].set_aside_reason = refused[k];
+    refused = detect_missing_pixels(session, dir);
+    problem = problem_of_session();
   } catch (const std::exception& e) {
     std::cerr << "cellalign solve: " << a.session << ": " << e.what() << "\n";
     return kExitBadInput;
@@ -184,7 +191,6 @@ int run_solve(const SolveArgs& a) {
     try {
       const DetectionOptions detection = detection_options_from_session(session);
       if (hole_correction_applies(session, detection)) {
-        const std::filesystem::path dir = std::filesystem::path(a.session).parent_path();
         const ObservationImage image_of = [&](std::size_t k) -> std::optional<GreyImage> {
           const Observation& o = session.observations[k];
           if (!o.image) return std::nullopt;
@@ -199,14 +205,7 @@ int run_solve(const SolveArgs& a) {
         const HoleCorrectionReport hc = correct_hole_centres(session, problem, report.base_from_workpiece, hc_options, image_of);
         hole_correction = hole_correction_to_json(hc);
         if (hc.corrected > 0) {
-          const std::vector<std::string> set_aside = [&] {
-            std::vector<std::string> r;
-            for (const SolveObservation& o : problem.observations) r.push_back(o.set_aside_reason);
-            return r;
-          }();
-          problem = solve_problem_from_session(session);
-          for (std::size_t k = 0; k < set_aside.size() && k < problem.observations.size(); ++k)
-            if (!set_aside[k].empty()) problem.observations[k].set_aside_reason = set_aside[k];
+          problem = problem_of_session();
           report = solve_workpiece_pose(problem, options);
         }
       }

@@ -52,6 +52,16 @@ struct Acc {
   }
 };
 
+// The true normal n tilted by exactly `deg` about a random axis perpendicular to it: what the
+// daemon knows from the robot pose and a first solve, to about 2 degrees.
+Eigen::Vector3d normal_off_by(const Eigen::Vector3d& n, double deg, std::mt19937_64& rng) {
+  std::uniform_real_distribution<double> U(0, 1);
+  // Drawn z, y, x: the order the bench drew them in before this helper (its tables are in docs).
+  const double z = U(rng) - 0.5, y = U(rng) - 0.5, x = U(rng) - 0.5;
+  const Eigen::Vector3d axis = n.cross(Eigen::Vector3d(x, y, z)).normalized();
+  return Eigen::AngleAxisd(deg * 3.14159265358979 / 180, axis) * n;
+}
+
 cv::Mat mat_of(const GreyImage& img) {
   // The bench renders Mono8; OpenCV's Mat wants a non-const pointer but nothing writes to it.
   return cv::Mat(img.height, img.width, CV_8UC1, const_cast<std::uint8_t*>(img.pixels.data()),
@@ -249,10 +259,7 @@ int main(int argc, char** argv) {
         o.camera = scene.camera;
         o.target = scene.target;
         if (kind == 1) {
-          // The true normal, tilted by normal_error_deg about a random axis perpendicular to it.
-          const Eigen::Vector3d n = plane_normal_in_camera(scene);
-          Eigen::Vector3d axis = n.cross(Eigen::Vector3d(U(rng) - 0.5, U(rng) - 0.5, U(rng) - 0.5)).normalized();
-          o.plane_normal_camera = Eigen::AngleAxisd(normal_error_deg * 3.14159265358979 / 180, axis) * n;
+          o.plane_normal_camera = normal_off_by(plane_normal_in_camera(scene), normal_error_deg, rng);
         }
         DetectionReport r;
         double best = 1e30;
@@ -303,9 +310,7 @@ int main(int argc, char** argv) {
       o.camera = scene.camera;
       o.target = scene.target;  // working distance stays the nominal 220 mm: the daemon's view
       if (kind == 1) {
-        const Eigen::Vector3d n = plane_normal_in_camera(scene);
-        Eigen::Vector3d axis = n.cross(Eigen::Vector3d(U(rng) - 0.5, U(rng) - 0.5, U(rng) - 0.5)).normalized();
-        o.plane_normal_camera = Eigen::AngleAxisd(normal_error_deg * 3.14159265358979 / 180, axis) * n;
+        o.plane_normal_camera = normal_off_by(plane_normal_in_camera(scene), normal_error_deg, rng);
       }
       const DetectionReport r = detect_target(f.image.view(), o);
       ++by_reason[static_cast<std::size_t>(r.status)];

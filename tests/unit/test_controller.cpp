@@ -20,6 +20,7 @@
 #include "cellalign/render.hpp"
 #include "cellalign/render_scenes.hpp"
 #include "cellalign/session.hpp"
+#include "controller_fakes.hpp"
 
 namespace cellalign::daemon {
 namespace {
@@ -27,30 +28,7 @@ namespace {
 namespace fs = std::filesystem;
 using nlohmann::json;
 
-// Serves the same frame on every trigger, stamped with the time of the trigger.
-class OneFrameCamera final : public CameraPort {
- public:
-  explicit OneFrameCamera(GreyImage image) : image_(std::move(image)) {}
-  bool open() noexcept override { return true; }
-  void close() noexcept override {}
-  CaptureResult capture(std::chrono::milliseconds) noexcept override {
-    CaptureResult r;
-    r.status = CaptureStatus::ok;
-    r.frame.image = image_;
-    r.frame.frame_id = ++id_;
-    r.frame.host_time_ns = monotonic_now_ns();
-    return r;
-  }
-  CameraStatus status() const noexcept override {
-    CameraStatus s;
-    s.state = LinkState::up;
-    return s;
-  }
-
- private:
-  GreyImage image_;
-  std::uint64_t id_ = 0;
-};
+using cellalign::testing::SelectedFrameCamera;
 
 // The example cell with the render scenes' camera, so the rendered ring is found.
 std::string config_text(const fs::path& state, int keep_jobs) {
@@ -82,7 +60,7 @@ class ControllerStorage : public ::testing::Test {
     fs::create_directories(dir_);
     config_ = parse_config(config_text(dir_ / "state", 2), dir_ / "cellalign.json");
     const RenderScene scene = paper_ring_scene(220, 10, 30, {1200, 1000}, 5);
-    camera_ = std::make_unique<OneFrameCamera>(render_frame(scene).image);
+    camera_ = std::make_unique<SelectedFrameCamera>(std::vector<GreyImage>{render_frame(scene).image});
     feeder_ = std::thread([this] {
       // A still robot at 250 Hz.
       std::uint64_t seq = 0;
@@ -116,14 +94,7 @@ class ControllerStorage : public ::testing::Test {
   }
 
   ResultCode run(CellController& c, PlcCommandCode code, std::uint16_t point = 0, std::uint16_t job = 0) {
-    PlcCommand cmd;
-    cmd.command = static_cast<std::uint16_t>(code);
-    cmd.request_id = ++request_;
-    cmd.point_number = point;
-    cmd.job_number = job;
-    c.submit(cmd);
-    c.run_pending();
-    return c.machine_snapshot().result_code();
+    return cellalign::testing::run_command(c, code, ++request_, point, job);
   }
 
   std::size_t observations_on_disk(const fs::path& job) {
@@ -135,7 +106,7 @@ class ControllerStorage : public ::testing::Test {
 
   fs::path dir_;
   DaemonConfig config_;
-  std::unique_ptr<OneFrameCamera> camera_;
+  std::unique_ptr<SelectedFrameCamera> camera_;
   PoseStore poses_;
   SteadyClock clock_;
   std::thread feeder_;

@@ -24,6 +24,8 @@
 #include "cellalign/session.hpp"
 #include "cellalign/simulation.hpp"
 #include "cli_runner.hpp"
+#include "controller_fakes.hpp"
+#include "hole_cell.hpp"
 
 namespace cellalign::daemon {
 namespace {
@@ -31,66 +33,14 @@ namespace {
 namespace fs = std::filesystem;
 using nlohmann::json;
 
-constexpr double kTiltDeg = 20.0;
-
-// Serves the frame the test selected, stamped with the time of the trigger.
-class SelectedFrameCamera final : public CameraPort {
- public:
-  explicit SelectedFrameCamera(std::vector<GreyImage> frames) : frames_(std::move(frames)) {}
-  void select(std::size_t k) { selected_.store(k); }
-  bool open() noexcept override { return true; }
-  void close() noexcept override {}
-  CaptureResult capture(std::chrono::milliseconds) noexcept override {
-    CaptureResult r;
-    r.status = CaptureStatus::ok;
-    r.frame.image = frames_[selected_.load() % frames_.size()];
-    r.frame.frame_id = ++id_;
-    r.frame.host_time_ns = monotonic_now_ns();
-    return r;
-  }
-  CameraStatus status() const noexcept override {
-    CameraStatus s;
-    s.state = LinkState::up;
-    return s;
-  }
-
- private:
-  std::vector<GreyImage> frames_;
-  std::atomic<std::size_t> selected_{0};
-  std::uint64_t id_ = 0;
-};
-
-struct Cell {
-  SimulatedCell sim;
-  std::vector<GreyImage> frames;
-  TargetModel hole;
-};
-
-const Cell& hole_cell() {
-  static const Cell c = [] {
-    Cell h;
-    SimulationOptions so;
-    so.images_per_point = 2;
-    so.pixel_sigma_px = 0.0;
-    so.robot_position_sigma_mm = 0.0;
-    so.robot_orientation_sigma_deg = 0.0;
-    so.seed = 5;
-    h.sim = simulate_cell(paper_cell_geometry(), so);
-    h.hole = paper_hole_scene(220, 0, 0, Eigen::Vector2d(1200, 1000), 1).target;
-    for (std::size_t k = 0; k < h.sim.session.observations.size(); ++k) {
-      RenderScene scene = render_scene_for_observation(h.sim, k, h.hole, kTiltDeg);
-      scene.blur_sigma_px = 1.0;
-      scene.noise_grey = 2.0;
-      h.frames.push_back(render_frame(scene).image);
-    }
-    return h;
-  }();
-  return c;
-}
+using cellalign::testing::hole_cell;
+using cellalign::testing::HoleCell;
+using cellalign::testing::kHoleTiltDeg;
+using cellalign::testing::SelectedFrameCamera;
 
 // The example daemon config with the simulated cell inline: its camera, hand-eye and points,
 // hole targets and, with `normals`, each point's surface normal.
-std::string config_text(const fs::path& state, const Cell& h, bool normals) {
+std::string config_text(const fs::path& state, const HoleCell& h, bool normals) {
   const fs::path dir = fs::path(CELLALIGN_TEST_DATA) / ".." / ".." / "config";
   std::ifstream in(dir / "cellalign.example.json");
   std::stringstream a;
@@ -99,7 +49,7 @@ std::string config_text(const fs::path& state, const Cell& h, bool normals) {
   Session cell = h.sim.session;
   cell.observations.clear();
   if (normals)
-    for (std::size_t i = 0; i < cell.points.size(); ++i) cell.points[i].normal = target_normal_in_workpiece(h.sim, i, kTiltDeg);
+    for (std::size_t i = 0; i < cell.points.size(); ++i) cell.points[i].normal = target_normal_in_workpiece(h.sim, i, kHoleTiltDeg);
   json doc = session_to_json(cell);
   doc["target"] = {{"kind", "hole"}, {"edge_radii_mm", h.hole.edge_radii_mm}, {"plate_thickness_mm", h.hole.plate_thickness_mm}};
   j.erase("cell_file");
@@ -143,14 +93,7 @@ class ControllerHoles : public ::testing::TestWithParam<bool> {
   }
 
   ResultCode run(CellController& c, PlcCommandCode code, std::uint16_t point = 0, std::uint16_t job = 0) {
-    PlcCommand cmd;
-    cmd.command = static_cast<std::uint16_t>(code);
-    cmd.request_id = ++request_;
-    cmd.point_number = point;
-    cmd.job_number = job;
-    c.submit(cmd);
-    c.run_pending();
-    return c.machine_snapshot().result_code();
+    return cellalign::testing::run_command(c, code, ++request_, point, job);
   }
 
   fs::path dir_;
@@ -173,7 +116,7 @@ json read_json(const fs::path& p) {
 
 TEST_P(ControllerHoles, SolveCorrectsHoleCentresFromTheFirstSolve) {
   const bool normals = GetParam();
-  const Cell& h = hole_cell();
+  const HoleCell& h = hole_cell();
   JobStore store(config_.storage.state_directory, config_.storage.keep_jobs);
   ASSERT_TRUE(store.open().ok());
   ControllerPorts ports;

@@ -6,6 +6,7 @@
 #include "cellalign/render_scenes.hpp"
 #include "cellalign/simulation.hpp"
 #include "cellalign/solver.hpp"
+#include "hole_cell.hpp"
 
 #include <gtest/gtest.h>
 
@@ -15,51 +16,30 @@
 namespace cellalign {
 namespace {
 
-constexpr double kTiltDeg = 20.0;
+using cellalign::testing::hole_cell;
+using cellalign::testing::HoleCell;
+using cellalign::testing::kHoleTiltDeg;
 
-struct HoleCell {
-  SimulatedCell cell;
-  std::vector<GreyImage> frames;
-  DetectionOptions detection;
-};
-
-// 6 points x 2 images, robot noise off so the solve's error comes from the centres alone.
-const HoleCell& hole_cell() {
-  static const HoleCell c = [] {
-    HoleCell h;
-    SimulationOptions so;
-    so.images_per_point = 2;
-    so.pixel_sigma_px = 0.0;
-    so.robot_position_sigma_mm = 0.0;
-    so.robot_orientation_sigma_deg = 0.0;
-    so.seed = 5;
-    h.cell = simulate_cell(paper_cell_geometry(), so);
-    const TargetModel hole = paper_hole_scene(220, 0, 0, Eigen::Vector2d(1200, 1000), 1).target;
-    for (std::size_t k = 0; k < h.cell.session.observations.size(); ++k) {
-      RenderScene scene = render_scene_for_observation(h.cell, k, hole, kTiltDeg);
-      scene.blur_sigma_px = 1.0;
-      scene.noise_grey = 2.0;
-      h.frames.push_back(render_frame(scene).image);
-    }
-    h.detection.camera = h.cell.session.camera;
-    h.detection.target = hole;
-    return h;
-  }();
-  return c;
+// The detector's configuration for the cell's holes.
+DetectionOptions hole_detection(const HoleCell& h) {
+  DetectionOptions d;
+  d.camera = h.sim.session.camera;
+  d.target = h.hole;
+  return d;
 }
 
 // The session as a capture leaves it: centres detected without a normal; points with normals.
 Session detected_session(const HoleCell& h) {
-  Session s = h.cell.session;
+  Session s = h.sim.session;
   for (std::size_t k = 0; k < s.observations.size(); ++k) {
-    const DetectionReport r = detect_target(h.frames[k].view(), h.detection);
+    const DetectionReport r = detect_target(h.frames[k].view(), hole_detection(h));
     EXPECT_TRUE(r.ok()) << k << ": " << r.reason;
     if (!r.ok()) continue;
     EXPECT_FALSE(r.targets.front().perspective_corrected);
     s.observations[k].pixel = r.targets.front().centre_px;
     s.observations[k].detection = {{"status", "ok"}, {"perspective_corrected", false}, {"frame_id", 100 + k}};
   }
-  for (std::size_t i = 0; i < s.points.size(); ++i) s.points[i].normal = target_normal_in_workpiece(h.cell, i, kTiltDeg);
+  for (std::size_t i = 0; i < s.points.size(); ++i) s.points[i].normal = target_normal_in_workpiece(h.sim, i, kHoleTiltDeg);
   return s;
 }
 
@@ -83,28 +63,28 @@ ObservationImage images_of(const HoleCell& h) {
 TEST(HoleCorrection, FirstSolveNormalsRemoveThePerspectiveBias) {
   const HoleCell& h = hole_cell();
   Session s = detected_session(h);
-  const double before_px = pixel_rms(s, h.cell);
+  const double before_px = pixel_rms(s, h.sim);
   const SolveProblem first_problem = solve_problem_from_session(s);
   const SolveReport first = solve_workpiece_pose(first_problem, SolveOptions{});
   ASSERT_TRUE(first.ok()) << first.message;
 
   HoleCorrectionOptions o;
-  o.detection = h.detection;
+  o.detection = hole_detection(h);
   ASSERT_TRUE(hole_correction_applies(s, o.detection));
   const HoleCorrectionReport hc = correct_hole_centres(s, first_problem, first.base_from_workpiece, o, images_of(h));
   EXPECT_EQ(hc.corrected, s.observations.size());
-  const double after_px = pixel_rms(s, h.cell);
+  const double after_px = pixel_rms(s, h.sim);
   const SolveReport second = solve_workpiece_pose(solve_problem_from_session(s), SolveOptions{});
   ASSERT_TRUE(second.ok()) << second.message;
   std::printf("hole centres vs truth, RMS: %.4f px uncorrected, %.4f px corrected (largest shift %.3f px); "
               "points %.4f mm -> %.4f mm\n",
-              before_px, after_px, hc.max_shift_px, point_rms_mm(first, h.cell), point_rms_mm(second, h.cell));
+              before_px, after_px, hc.max_shift_px, point_rms_mm(first, h.sim), point_rms_mm(second, h.sim));
   // At 20 degrees the uncorrected bias is tenths of a pixel (issue: ~0.3 px); corrected, the
   // detector's own bar for holes with the normal known (0.04 px RMS) applies, with margin for
   // 12 frames.
   EXPECT_GT(before_px, 0.15);
   EXPECT_LT(after_px, 0.05);
-  EXPECT_LT(point_rms_mm(second, h.cell), point_rms_mm(first, h.cell));
+  EXPECT_LT(point_rms_mm(second, h.sim), point_rms_mm(first, h.sim));
   for (const Observation& ob : s.observations) {
     EXPECT_TRUE(ob.detection.value("perspective_corrected", false));
     EXPECT_EQ(ob.detection["uncorrected_centre_px"].size(), 2u);
@@ -131,7 +111,7 @@ TEST(HoleCorrection, WhatCannotBeCorrectedIsKeptAndSaysWhy) {
   const SolveReport first = solve_workpiece_pose(problem, SolveOptions{});
   ASSERT_TRUE(first.ok()) << first.message;
   HoleCorrectionOptions o;
-  o.detection = h.detection;
+  o.detection = hole_detection(h);
   const std::size_t unreadable = 2;
   const ObservationImage image_of = [&h](std::size_t k) -> std::optional<GreyImage> {
     if (k == unreadable) return std::nullopt;
@@ -167,7 +147,9 @@ TEST(HoleCorrection, WhatCannotBeCorrectedIsKeptAndSaysWhy) {
   ring.detection.target.kind = TargetModel::Kind::ring;
   EXPECT_FALSE(hole_correction_applies(s, ring.detection));
   Session untouched = before;
-  EXPECT_EQ(correct_hole_centres(untouched, problem, first.base_from_workpiece, ring, image_of).corrected, 0u);
+  const HoleCorrectionReport none = correct_hole_centres(untouched, problem, first.base_from_workpiece, ring, image_of);
+  EXPECT_EQ(none.corrected, 0u);
+  for (HoleCorrectionOutcome outcome : none.outcomes) EXPECT_EQ(outcome, HoleCorrectionOutcome::not_a_hole);
 }
 
 TEST(HoleCorrection, NormalInTheCameraFrameFollowsTheTransforms) {

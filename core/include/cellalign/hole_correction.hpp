@@ -42,6 +42,7 @@ enum class HoleCorrectionOutcome {
   no_pixel,           // nothing detected in the first place (set aside by the solve)
   no_image,           // its frame could not be read: kept uncorrected
   refused,            // the detector refused the frame with the normal: kept uncorrected
+  not_a_hole,         // the target is not a drilled hole (rings correct themselves)
 };
 const char* to_string(HoleCorrectionOutcome outcome) noexcept;
 
