@@ -23,10 +23,8 @@ foreach(bench_source ${CELLALIGN_BENCHES})
 endforeach()
 
 # The solver's accuracy bars (a table on stdout; fails when a bar is missed). Not a timing test.
-# 24-vs-trim is tolerated: in this simulation the robust method sits at the maximum-likelihood
-# level (equal to the untrimmed paper pipeline) and the paper's 80 % trim costs only 8-12 %, so a
-# 15 % margin over it cannot be reached by any estimator on these data (docs/solver.md).
-add_test(NAME solver_accuracy_bars COMMAND bench_solver_accuracy 200 1 --tolerate 24-vs-trim)
+# 5000 trials (about 20 s): at 200 the medians scatter by 1 to 2 %, as much as some bars' margins.
+add_test(NAME solver_accuracy_bars COMMAND bench_solver_accuracy 5000 1)
 set_tests_properties(solver_accuracy_bars PROPERTIES TIMEOUT 900)
 
 # Driver and daemon tests: one folder each, with its own CMakeLists (they link driver targets).

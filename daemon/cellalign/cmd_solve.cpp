@@ -51,8 +51,8 @@ struct SolveArgs {
   std::string noise = "0.1,0.1,0.02";
   std::string truth;
   std::vector<double> poi;
-  double trim = 1.0;
-  std::string trim_scope = "global";
+  double trim = 0.0;  // 0: not given (the method's default: paper 0.8, robust off)
+  std::string trim_scope = "per-point";
   std::string out;
 };
 
@@ -169,8 +169,8 @@ int run_solve(const SolveArgs& a) {
     std::cerr << "cellalign solve: " << e.what() << "\n";
     return kExitBadInput;
   }
-  if (a.trim < 1.0) options.trim_keep_fraction = a.trim;
-  options.trim_scope = a.trim_scope == "per-point" ? SolveOptions::TrimScope::per_point : SolveOptions::TrimScope::global;
+  if (a.trim > 0.0) options.trim_keep_fraction = a.trim;
+  options.trim_scope = a.trim_scope == "global" ? SolveOptions::TrimScope::global : SolveOptions::TrimScope::per_point;
   if (a.poi.size() % 3 != 0) {
     std::cerr << "cellalign solve: --poi takes x,y,z triples\n";
     return kExitBadInput;
@@ -287,10 +287,10 @@ void add_solve_command(CLI::App& app, int& exit_code) {
   cmd->add_option("--truth", args->truth, "ground truth of a simulation (truth.json): prints the true error");
   cmd->add_option("--poi", args->poi, "points of interest x,y,z in the workpiece frame (repeatable)")
       ->delimiter(',');
-  cmd->add_option("--trim", args->trim, "keep only this fraction by ray distance (the paper's 0.8); 1 = off")
+  cmd->add_option("--trim", args->trim, "keep only this fraction by ray distance; 1 = off (default: 0.8 with --method paper, off with robust)")
       ->check(CLI::Range(0.05, 1.0));
   cmd->add_option("--trim-scope", args->trim_scope,
-                  "global: keep that fraction of all images, sorted in one list; per-point: of each point's images (3 of 4)")
+                  "per-point: keep that fraction of each point's images (3 of 4); global: of all images, sorted in one list")
       ->check(CLI::IsMember({"per-point", "global"}))
       ->capture_default_str();
   cmd->add_option("--out", args->out, "also write the result document to this file (atomically)");

@@ -1,6 +1,7 @@
 // Accuracy benchmark of the self-positioning solve on the simulated paper cell: the robust
 // method and the paper's pipeline on the same data in the same run, with the bars of the solver
 // issue checked and printed. Usage: bench_solver_accuracy [trials=200] [seed=1] [--tolerate ID]...
+// The ctest runs 5000 trials: at 200 the medians scatter by 1 to 2 %, more than some margins.
 // Exit code 0 when every bar is met (or named with --tolerate, printed as FAIL (tolerated)).
 #include "cellalign/simulation.hpp"
 #include "cellalign/solver.hpp"
@@ -65,6 +66,13 @@ CellGeometry subset(const CellGeometry& g, const std::vector<std::size_t>& keep)
   return s;
 }
 
+// The simulation seed of trial i of one scenario. Each (seed, scenario, trial) gets its own
+// stream, so runs with different seeds share no trial (seed + i made seeds 1 and 2 share all
+// but one) and the scenarios of one run are independent of each other.
+std::uint64_t trial_seed(std::uint64_t seed0, std::uint64_t scenario, int trial) {
+  return (seed0 << 32) | (scenario << 24) | static_cast<std::uint64_t>(trial);
+}
+
 SolveOptions options_for(SolveMethod m, std::optional<double> trim = {}) {
   SolveOptions o;
   o.method = m;
@@ -97,8 +105,13 @@ int main(int argc, char** argv) {
       positional.emplace_back(argv[i]);
     }
   }
-  const int trials = positional.size() > 0 ? std::atoi(positional[0].c_str()) : 200;
+  const int trials = !positional.empty() ? std::atoi(positional[0].c_str()) : 200;
   const std::uint64_t seed0 = positional.size() > 1 ? std::strtoull(positional[1].c_str(), nullptr, 10) : 1;
+  if (trials < 1 || trials >= (1 << 24) || seed0 >= (std::uint64_t{1} << 32)) {
+    std::fprintf(stderr, "bench_solver_accuracy: trials must be 1 to 16777215 and seed below 2^32 (got %s, %s)\n",
+                 !positional.empty() ? positional[0].c_str() : "200", positional.size() > 1 ? positional[1].c_str() : "1");
+    return 2;
+  }
   const CellGeometry paper = paper_cell_geometry();
   std::printf("Simulated paper cell: pixel 0.1 px, robot 0.10 mm and 0.02 deg per axis, %d trials, seed %llu\n",
               trials, static_cast<unsigned long long>(seed0));
@@ -125,7 +138,7 @@ int main(int argc, char** argv) {
   std::vector<TrialError> r6, p6;
   for (int i = 0; i < trials; ++i) {
     SimulationOptions so;
-    so.seed = seed0 + static_cast<std::uint64_t>(i);
+    so.seed = trial_seed(seed0, 0, i);
     const SimulatedCell cell = simulate_cell(paper, so);
     const SolveProblem problem = solve_problem_from_session(cell.session);
     r6.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::robust))));
@@ -138,7 +151,7 @@ int main(int argc, char** argv) {
   std::vector<TrialError> r24, p24t, p24, p24r, p24g;
   for (int i = 0; i < trials; ++i) {
     SimulationOptions so;
-    so.seed = 100000 + seed0 + static_cast<std::uint64_t>(i);
+    so.seed = trial_seed(seed0, 1, i);
     so.images_per_point = 4;
     const SimulatedCell cell = simulate_cell(paper, so);
     const SolveProblem problem = solve_problem_from_session(cell.session);
@@ -149,14 +162,14 @@ int main(int argc, char** argv) {
     by_residual.trim_score = SolveOptions::TrimScore::reprojection;
     p24r.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, by_residual)));
     SolveOptions one_list = options_for(SolveMethod::paper);
-    one_list.trim_scope = SolveOptions::TrimScope::per_point;
+    one_list.trim_scope = SolveOptions::TrimScope::global;
     p24g.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, one_list)));
   }
   report_row("24 images", "robust", r24);
   report_row("24 images", "paper 80% trim", p24t);
   report_row("24 images", "paper no trim", p24);
   report_row("24 images", "paper trim (px)", p24r);
-  report_row("24 images", "paper trim/point", p24g);
+  report_row("24 images", "paper trim/all", p24g);
 
   // --- one gross outlier among 24.
   struct OutlierCase {
@@ -169,11 +182,11 @@ int main(int argc, char** argv) {
   std::vector<std::pair<int, int>> outlier_stats;  // within bound, flagged
   std::vector<int> paper_outlier_bad;
   for (const OutlierCase& c : cases) {
-    std::vector<TrialError> ro, po;
-    int within = 0, flagged = 0, paper_bad = 0;
+    std::vector<TrialError> ro, po, pg;
+    int within = 0, flagged = 0, paper_bad = 0, global_bad = 0;
     for (int i = 0; i < trials; ++i) {
       SimulationOptions so;
-      so.seed = 200000 + seed0 + static_cast<std::uint64_t>(i);
+      so.seed = trial_seed(seed0, 2, i);
       so.images_per_point = 4;
       const SimulatedCell clean = simulate_cell(paper, so);
       so.outliers = {c.spec};
@@ -183,16 +196,23 @@ int main(int argc, char** argv) {
       const TrialError ec = evaluate(clean, pc, solve_workpiece_pose(pc, options_for(SolveMethod::robust)));
       const TrialError ed = evaluate(dirty, pd, solve_workpiece_pose(pd, options_for(SolveMethod::robust)));
       const TrialError ep = evaluate(dirty, pd, solve_workpiece_pose(pd, options_for(SolveMethod::paper)));
+      SolveOptions one_list = options_for(SolveMethod::paper);
+      one_list.trim_scope = SolveOptions::TrimScope::global;
+      const TrialError eg = evaluate(dirty, pd, solve_workpiece_pose(pd, one_list));
       ro.push_back(ed);
       po.push_back(ep);
+      pg.push_back(eg);
       within += ed.solved && ec.solved && ed.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1;
       flagged += ed.flagged_outlier;
       paper_bad += !(ep.solved && ec.solved && ep.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1);
+      global_bad += !(eg.solved && ec.solved && eg.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1);
     }
     report_row(c.name, "robust", ro);
     report_row(c.name, "paper 80% trim", po);
-    std::printf("%-34s %-16s within 1.25x+0.1mm of clean: %.1f%%, outlier flagged: %.1f%% (paper outside: %.1f%%)\n", "",
-                "robust", 100.0 * within / trials, 100.0 * flagged / trials, 100.0 * paper_bad / trials);
+    report_row(c.name, "paper trim/all", pg);
+    std::printf("%-34s %-16s within 1.25x+0.1mm of clean: %.1f%%, outlier flagged: %.1f%% (paper outside: %.1f%%, global trim %.1f%%)\n",
+                "", "robust", 100.0 * within / trials, 100.0 * flagged / trials, 100.0 * paper_bad / trials,
+                100.0 * global_bad / trials);
     outlier_stats.emplace_back(within, flagged);
     paper_outlier_bad.push_back(paper_bad);
   }
@@ -203,7 +223,7 @@ int main(int argc, char** argv) {
   const CellGeometry three = subset(paper, {0, 3, 4});
   for (int i = 0; i < trials; ++i) {
     SimulationOptions so;
-    so.seed = 300000 + seed0 + static_cast<std::uint64_t>(i);
+    so.seed = trial_seed(seed0, 3, i);
     const SimulatedCell c4 = simulate_cell(four, so);
     const SolveProblem q4 = solve_problem_from_session(c4.session);
     m4.push_back(evaluate(c4, q4, solve_workpiece_pose(q4, options_for(SolveMethod::robust))));
@@ -243,10 +263,14 @@ int main(int argc, char** argv) {
     const double rp = med(r24, true), rt = med(r24, false);
     std::printf("  24 images: point RMS robust %.3f / paper trim %.3f / no trim %.3f; t %.3f / %.3f / %.3f mm\n", rp,
                 med(p24t, true), med(p24, true), rt, med(p24t, false), med(p24, false));
+    std::printf("  24 images: robust / paper trim %.3f (point RMS), %.3f (t); against the global trim reading %.3f, %.3f\n",
+                rp / med(p24t, true), rt / med(p24t, false), rp / med(p24g, true), rt / med(p24g, false));
     bar("24-vs-trim", rp <= 0.85 * med(p24t, true) && rt <= 0.85 * med(p24t, false),
         "24 images: point RMS and translation >= 15 % lower than the paper with its 80 % trim");
-    // Without outliers both are (near) maximum-likelihood estimates of the same data: medians
-    // of 200 trials differ by sampling noise alone, so "no worse" allows 1 %.
+    // Without outliers both are (near) maximum-likelihood estimates of the same data. The robust
+    // method pays for its outlier test: about 2.4 % of clean trials lose one good image to a
+    // false alarm (1e-3 per observation), which raises its median by about 0.3 %; the medians of
+    // 5000 trials scatter by about 0.3 % more. "No worse" allows 1 %.
     bar("24-vs-notrim", rp <= 1.01 * med(p24, true) && rt <= 1.01 * med(p24, false),
         "24 images: no worse than the paper without the trim (medians within 1 %)");
   }

@@ -7,6 +7,8 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <map>
+#include <numeric>
 #include <sstream>
 #include <string>
 #include <sys/wait.h>
@@ -59,6 +61,31 @@ TEST(Cli, PaperMethodAndHumanSummary) {
   const CliRun j = run("solve " + (d / "session.json").string() + " --method paper --json");
   ASSERT_EQ(j.exit_code, 0);
   EXPECT_EQ(nlohmann::json::parse(j.out)["method"], "paper");
+  fs::remove_all(d);
+}
+
+TEST(Cli, PaperTrimOptions) {
+  // 6 points x 4 images, no outlier. --method paper trims 3 of each point's 4 by default; one
+  // list keeps floor(0.8 x 24) = 19; --trim 1 turns the paper's trim off (all 24 used).
+  const fs::path d = temp_dir("trim");
+  ASSERT_EQ(run("simulate --out " + d.string() + " --images-per-point 4 --seed 5").exit_code, 0);
+  const auto used_per_point = [&](const std::string& extra) {
+    const CliRun r = run("solve " + (d / "session.json").string() + " --method paper --json" + extra);
+    EXPECT_EQ(r.exit_code, 0) << extra;
+    const nlohmann::json doc = nlohmann::json::parse(r.out);
+    std::map<std::string, int> of_point;
+    for (const auto& o : doc.at("observations"))
+      of_point[o["point"].get<std::string>()] += o["used"].get<bool>() ? 1 : 0;
+    std::vector<int> used;
+    for (const auto& [id, n] : of_point) used.push_back(n);
+    return used;
+  };
+  const auto total = [](const std::vector<int>& v) { return std::accumulate(v.begin(), v.end(), 0); };
+  EXPECT_EQ(used_per_point(""), std::vector<int>(6, 3));
+  EXPECT_EQ(used_per_point(" --trim-scope per-point"), std::vector<int>(6, 3));
+  EXPECT_EQ(total(used_per_point(" --trim-scope global")), 19);
+  EXPECT_EQ(used_per_point(" --trim 1"), std::vector<int>(6, 4));
+  EXPECT_EQ(total(used_per_point(" --trim 0.5 --trim-scope global")), 12);
   fs::remove_all(d);
 }
 

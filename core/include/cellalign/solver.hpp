@@ -60,13 +60,15 @@ struct SolveOptions {
   // rays of its point; reprojection, each image's pixel residual under the current solution.
   enum class TrimScore { ray_distance, reprojection };
   TrimScore trim_score = TrimScore::ray_distance;
-  // Over which images the trim sorts. The paper scores each image against the other images of
-  // its point (eq. 9 is indexed by point i and image j), then keeps "the best 80 % of the
-  // sorted images": global sorts all images in one list and keeps floor(fraction x N) (at least
-  // 4); per_point sorts within each point and keeps floor(fraction x n) of its n images (at
-  // least 1), so 3 of 4. docs/solver.md measures both.
+  // Over which images the trim sorts. The paper evaluates "each image of the i-th point" against
+  // the other images of that point (eq. 9 is indexed by point i and image j), then keeps "the
+  // first 80 % of the sorted images". per_point sorts within each point and keeps
+  // floor(fraction x n) of its n images (at least 1), so 3 of 4; global sorts all images in one
+  // list and keeps floor(fraction x N) (at least 4). per_point is the default: of the two
+  // readings only it behaves as our requirements describe the paper's trim (20 to 30 % worse
+  // than no trim on clean data); docs/solver.md measures both.
   enum class TrimScope { global, per_point };
-  TrimScope trim_scope = TrimScope::global;
+  TrimScope trim_scope = TrimScope::per_point;
   // Scale the covariance by the variance factor when the chi-square test says the noise model is
   // too optimistic for this data (p < 1 %), so the predicted error is never knowingly too small.
   bool inflate_covariance_when_inconsistent = true;
