@@ -24,7 +24,10 @@ endforeach()
 
 # The solver's accuracy bars (a table on stdout; fails when a bar is missed). Not a timing test.
 # 5000 trials (about 20 s): at 200 the medians scatter by 1 to 2 %, as much as some bars' margins.
-add_test(NAME solver_accuracy_bars COMMAND bench_solver_accuracy 5000 1)
+# The ASan build runs 500 (the first 500 of the same trials; 5000 take 9 minutes there): it
+# checks memory, the normal build checks the statistics.
+set(CELLALIGN_SOLVER_BENCH_TRIALS 5000 CACHE STRING "trials of the solver accuracy ctest")
+add_test(NAME solver_accuracy_bars COMMAND bench_solver_accuracy ${CELLALIGN_SOLVER_BENCH_TRIALS} 1)
 set_tests_properties(solver_accuracy_bars PROPERTIES TIMEOUT 900)
 
 # Driver and daemon tests: one folder each, with its own CMakeLists (they link driver targets).
