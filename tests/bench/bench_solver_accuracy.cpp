@@ -80,6 +80,13 @@ SolveOptions options_for(SolveMethod m, std::optional<double> trim = {}) {
   return o;
 }
 
+// The paper's pipeline with the other reading of its trim: all images sorted in one list.
+SolveOptions paper_trim_of_one_list() {
+  SolveOptions o = options_for(SolveMethod::paper);
+  o.trim_scope = SolveOptions::TrimScope::global;
+  return o;
+}
+
 struct Run {
   std::vector<TrialError> errors;
 };
@@ -161,9 +168,7 @@ int main(int argc, char** argv) {
     SolveOptions by_residual = options_for(SolveMethod::paper);
     by_residual.trim_score = SolveOptions::TrimScore::reprojection;
     p24r.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, by_residual)));
-    SolveOptions one_list = options_for(SolveMethod::paper);
-    one_list.trim_scope = SolveOptions::TrimScope::global;
-    p24g.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, one_list)));
+    p24g.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, paper_trim_of_one_list())));
   }
   report_row("24 images", "robust", r24);
   report_row("24 images", "paper 80% trim", p24t);
@@ -196,21 +201,23 @@ int main(int argc, char** argv) {
       const TrialError ec = evaluate(clean, pc, solve_workpiece_pose(pc, options_for(SolveMethod::robust)));
       const TrialError ed = evaluate(dirty, pd, solve_workpiece_pose(pd, options_for(SolveMethod::robust)));
       const TrialError ep = evaluate(dirty, pd, solve_workpiece_pose(pd, options_for(SolveMethod::paper)));
-      SolveOptions one_list = options_for(SolveMethod::paper);
-      one_list.trim_scope = SolveOptions::TrimScope::global;
-      const TrialError eg = evaluate(dirty, pd, solve_workpiece_pose(pd, one_list));
+      const TrialError eg = evaluate(dirty, pd, solve_workpiece_pose(pd, paper_trim_of_one_list()));
+      // The outlier bar: solved, and the point error within 1.25x + 0.1 mm of the clean trial's.
+      const auto near_clean = [&ec](const TrialError& e) {
+        return e.solved && ec.solved && e.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1;
+      };
       ro.push_back(ed);
       po.push_back(ep);
       pg.push_back(eg);
-      within += ed.solved && ec.solved && ed.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1;
+      within += near_clean(ed);
       flagged += ed.flagged_outlier;
-      paper_bad += !(ep.solved && ec.solved && ep.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1);
-      global_bad += !(eg.solved && ec.solved && eg.point_rms_mm <= 1.25 * ec.point_rms_mm + 0.1);
+      paper_bad += !near_clean(ep);
+      global_bad += !near_clean(eg);
     }
     report_row(c.name, "robust", ro);
     report_row(c.name, "paper 80% trim", po);
     report_row(c.name, "paper trim/all", pg);
-    std::printf("%-34s %-16s within 1.25x+0.1mm of clean: %.1f%%, outlier flagged: %.1f%% (paper outside: %.1f%%, global trim %.1f%%)\n",
+    std::printf("%-34s %-16s within 1.25x+0.1mm of clean: %.1f%%, outlier flagged: %.1f%% (paper outside: %.1f%%, one-list trim %.1f%%)\n",
                 "", "robust", 100.0 * within / trials, 100.0 * flagged / trials, 100.0 * paper_bad / trials,
                 100.0 * global_bad / trials);
     outlier_stats.emplace_back(within, flagged);
@@ -263,7 +270,7 @@ int main(int argc, char** argv) {
     const double rp = med(r24, true), rt = med(r24, false);
     std::printf("  24 images: point RMS robust %.3f / paper trim %.3f / no trim %.3f; t %.3f / %.3f / %.3f mm\n", rp,
                 med(p24t, true), med(p24, true), rt, med(p24t, false), med(p24, false));
-    std::printf("  24 images: robust / paper trim %.3f (point RMS), %.3f (t); against the global trim reading %.3f, %.3f\n",
+    std::printf("  24 images: robust / paper trim %.3f (point RMS), %.3f (t); against the one-list trim %.3f, %.3f\n",
                 rp / med(p24t, true), rt / med(p24t, false), rp / med(p24g, true), rt / med(p24g, false));
     bar("24-vs-trim", rp <= 0.85 * med(p24t, true) && rt <= 0.85 * med(p24t, false),
         "24 images: point RMS and translation >= 15 % lower than the paper with its 80 % trim");
