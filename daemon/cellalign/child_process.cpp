@@ -13,11 +13,14 @@
 #include <thread>
 #include <unistd.h>
 
+#include "service_sandbox.hpp"
+
 namespace cellalign::cli {
 
 ChildProcess::~ChildProcess() { terminate(); }
 
-void ChildProcess::start(const std::vector<std::string>& argv, const std::string& log_file, bool pipe_stdout) {
+void ChildProcess::start(const std::vector<std::string>& argv, const std::string& log_file, bool pipe_stdout,
+                         const SandboxProgram* sandbox) {
   if (argv.empty()) throw std::runtime_error("no program to start");
   name_ = std::filesystem::path(argv[0]).filename().string();
   int in[2] = {-1, -1}, out[2] = {-1, -1};
@@ -45,6 +48,7 @@ void ChildProcess::start(const std::vector<std::string>& argv, const std::string
     if (pipe_stdout) ::dup2(out[1], STDOUT_FILENO);
     else if (log_fd >= 0) ::dup2(log_fd, STDOUT_FILENO);
     if (log_fd >= 0) ::dup2(log_fd, STDERR_FILENO);
+    if (sandbox != nullptr) sandbox->apply_in_child();
     ::execv(args[0], args.data());
     ::_exit(127);
   }

@@ -11,6 +11,8 @@
 
 namespace cellalign::cli {
 
+class SandboxProgram;
+
 class ChildProcess {
  public:
   ChildProcess() = default;
@@ -19,8 +21,10 @@ class ChildProcess {
   ChildProcess& operator=(const ChildProcess&) = delete;
 
   // Starts argv[0] (a path) with the arguments. stdout_to: empty = a pipe we read; else a file
-  // the child's stdout and stderr are appended to (logs). Throws std::runtime_error.
-  void start(const std::vector<std::string>& argv, const std::string& log_file = {}, bool pipe_stdout = true);
+  // the child's stdout and stderr are appended to (logs). `sandbox`: applied in the child before
+  // exec (cellalignd as its unit runs it, service_sandbox.hpp). Throws std::runtime_error.
+  void start(const std::vector<std::string>& argv, const std::string& log_file = {}, bool pipe_stdout = true,
+             const SandboxProgram* sandbox = nullptr);
 
   // Writes one line to the child's stdin. False when the child is gone.
   bool write_line(const std::string& line) noexcept;

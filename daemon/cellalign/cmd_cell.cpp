@@ -32,6 +32,7 @@
 #include <poll.h>
 #include <string>
 #include <sys/socket.h>
+#include <sys/stat.h>
 #include <thread>
 #include <unistd.h>
 #include <vector>
@@ -40,11 +41,13 @@
 #include <modbus.h>
 #include <nlohmann/json.hpp>
 
+#include "cellalign/daemon/job_store.hpp"
 #include "cellalign/job.hpp"
 #include "cellalign/register_codec.hpp"
 #include "cellalign/render.hpp"
 #include "cellalign/simulation.hpp"
 #include "child_process.hpp"
+#include "service_sandbox.hpp"
 #include "commands.hpp"
 #include "files.hpp"
 
@@ -339,7 +342,7 @@ json config_document(const CellArgs& a, int rsi_port, int daemon_port, const std
                            {"packet_size", 8192}}},  // loopback MTU: 3x faster than the 1400 of auto-negotiation here
           {"robot_link",
            {{"driver", "rsi"},
-            {"rsi", {{"bind_address", "127.0.0.1"}, {"port", rsi_port}, {"mode", "answer"}, {"realtime", false}}},
+            {"rsi", {{"bind_address", "127.0.0.1"}, {"controller_address", "127.0.0.1"}, {"port", rsi_port}, {"mode", "answer"}, {"realtime", false}}},
             {"max_pose_age_ms", 100},
             {"stillness", {{"window_ms", 200}, {"max_translation_mm", 0.01}, {"max_rotation_deg", 0.005}}}}},
           {"plc", {{"bind_address", "127.0.0.1"}, {"port", daemon_port}}},
@@ -369,7 +372,12 @@ int run_cell(const CellArgs& a) {
     char tmpl[] = "/tmp/cellalign-cell-XXXXXX";
     if (::mkdtemp(tmpl) == nullptr) throw std::runtime_error("mkdtemp failed");
     dir = tmpl;
+    // The daemon runs as the service user: it must reach its config and state here.
+    ::chmod(tmpl, 0755);
   }
+  // Absolute, so every path printed and written into the config opens from anywhere (a relative
+  // path in the config resolves against the config file's folder).
+  dir = std::filesystem::absolute(dir).lexically_normal();
   std::filesystem::create_directories(dir / "frames");
   TargetModel ring;
   ring.kind = TargetModel::Kind::ring;
@@ -415,7 +423,14 @@ int run_cell(const CellArgs& a) {
                "--start", start},
               (dir / "robot-sim.log").string());
   if (!robot.wait_for_line("ready", 10s)) throw std::runtime_error("the robot simulator did not start");
-  daemon.start({find_tool("cellalignd"), "--config", (dir / "config.json").string()}, (dir / "cellalignd.log").string(), false);
+  // cellalignd as its unit runs it: the service user, the unit's capabilities and families.
+  const ServiceSandbox sandbox = shipped_unit_sandbox();
+  give_to_service_user((dir / "state").string(), sandbox);
+  for (const char* file : {"config.json", "cell.json"}) let_service_read((dir / file).string(), sandbox);
+  std::cerr << "cellalignd runs as the unit runs it: " << sandbox.describe() << "\n";
+  const SandboxProgram unit(sandbox);
+  daemon.start({find_tool("cellalignd"), "--config", (dir / "config.json").string()}, (dir / "cellalignd.log").string(), false,
+               &unit);
   std::cerr << "waiting for cellalignd and its links (camera, robot pose)...\n";
   if (!wait_for_daemon(daemon_port, daemon, 30s))
     throw std::runtime_error("cellalignd did not come up with its links (see " + (dir / "cellalignd.log").string() + ")");
@@ -428,7 +443,8 @@ int run_cell(const CellArgs& a) {
                        {"base_from_workpiece_kuka", {{"x", truth.x}, {"y", truth.y}, {"z", truth.z}, {"a", truth.a}, {"b", truth.b}, {"c", truth.c}}},
                        {"plc", {{"address", "127.0.0.1"}, {"port", plc_port}, {"unit_id", 1}}},
                        {"images_per_point", a.images_per_point},
-                       {"directory", dir.string()}};
+                       {"directory", dir.string()},
+                       {"jobs_directory", (dir / "state" / "jobs").string()}};
     std::cout << line.dump() << std::endl;
     std::signal(SIGTERM, on_stop_signal);
     std::signal(SIGINT, on_stop_signal);
@@ -462,6 +478,8 @@ int run_cell(const CellArgs& a) {
   SolveProblem points_only;
   for (const LocatingPoint& p : cell.session.points) points_only.points.push_back(p.xyz);
   const TruthComparison cmp = compare_with_truth(published, cell.base_from_workpiece, points_only);
+  const std::filesystem::path job_dir = cellalign::daemon::newest_job_directory(dir / "state");
+  const cellalign::daemon::CaptureRetryTotals retries = cellalign::daemon::read_capture_retries(job_dir);
   const double rms_mm = cmp.point_rms_mm, worst_mm = cmp.point_max_mm, dt = cmp.translation_mm, dr = cmp.rotation_deg;
   const json report = {{"result_code", to_string(code)},
                        {"state", s[0]},
@@ -479,7 +497,10 @@ int run_cell(const CellArgs& a) {
                        {"point_error_rms_mm", rms_mm},
                        {"point_error_max_mm", worst_mm},
                        {"job_seconds", job_s},
-                       {"directory", dir.string()}};
+                       {"camera_link_retries", {{"captures", retries.captures}, {"retriggers", retries.retriggers},
+                                                {"stream_rebuilds", retries.stream_rebuilds}}},
+                       {"directory", dir.string()},
+                       {"job_directory", job_dir.string()}};
   if (a.json_output) {
     std::cout << report.dump(2) << "\n";
   } else {
@@ -493,8 +514,13 @@ int run_cell(const CellArgs& a) {
     std::printf("error: translation %.3f mm, rotation %.4f deg; at the locating points RMS %.3f mm, max %.3f mm "
                 "(predicted 3-sigma %.3f mm)\n",
                 dt, dr, rms_mm, worst_mm, f(34));
-    std::printf("job %.1f s through the registers, %.1f s in all; job files in %s\n", job_s,
-                std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count(), (dir / "state").c_str());
+    std::printf("camera link: %llu captures, %llu re-triggers, %llu stream rebuilds (hidden retries; 0 expected)\n",
+                static_cast<unsigned long long>(retries.captures), static_cast<unsigned long long>(retries.retriggers),
+                static_cast<unsigned long long>(retries.stream_rebuilds));
+    std::printf("job %.1f s through the registers, %.1f s in all\n", job_s,
+                std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+    std::printf("job directory: %s  (cellalign replay / cellalign report take it)\n",
+                job_dir.c_str());
   }
   return code == ResultCode::ok ? kExitOk : kExitSolveFailed;
 }

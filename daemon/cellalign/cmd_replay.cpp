@@ -3,6 +3,7 @@
 // into the pose store), under a clock that shows each capture its recorded time. Every input is
 // what the daemon saw the first time, so the result must be the same to the last digit; the
 // command compares it with the job's result.json and says so.
+#include <chrono>
 #include <algorithm>
 #include <filesystem>
 #include <iostream>
@@ -144,6 +145,10 @@ int run_replay(const ReplayArgs& a) {
   }
   std::cerr << "\n";
   const ResultCode solve_code = command(PlcCommandCode::solve, 0, 0);
+  // The command log and the report are written off the worker, as in the daemon: let them
+  // finish, so the replay directory holds them (and a temporary one is removed after them).
+  if (!controller.wait_background_idle(std::chrono::minutes(5)))
+    std::cerr << "replay: the command log or the report was still being written after 5 min\n";
 
   const fs::path replay_result = job_store.job_directory(controller.current_serial()) / "result.json";
   bool identical = false;

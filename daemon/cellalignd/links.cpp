@@ -1,8 +1,10 @@
 #include "links.hpp"
 
+#include <arpa/inet.h>
 #include <chrono>
 
 #include "cellalign/aravis/aravis_camera.hpp"
+#include "cellalign/aravis/host_check.hpp"
 #include "cellalign/daemon/config_reader.hpp"
 #include "cellalign/kuka_modbus/modbus_pose_source.hpp"
 #include "cellalign/kuka_rsi/rsi_pose_source.hpp"
@@ -64,10 +66,14 @@ kuka_rsi::RsiOptions rsi_options(const DaemonConfig& c) {
   const ConfigReader r(c.file);
   const json& b = r.object(c.robot.options, "robot_link", "rsi");
   const std::string p = "robot_link.rsi";
-  r.check_keys(b, p, {"bind_address", "port", "mode", "sen_type", "cycle_ms", "link_timeout_ms", "realtime",
-                      "realtime_priority"});
+  r.check_keys(b, p, {"bind_address", "controller_address", "port", "mode", "sen_type", "cycle_ms", "link_timeout_ms",
+                      "realtime", "realtime_priority"});
   kuka_rsi::RsiOptions o;
   o.bind_address = r.text(b, p, "bind_address", "0.0.0.0");
+  o.controller_address = r.text(b, p, "controller_address", "");
+  in_addr parsed{};
+  if (!o.controller_address.empty() && ::inet_pton(AF_INET, o.controller_address.c_str(), &parsed) != 1)
+    r.fail(p + ".controller_address", "expected the robot controller's IPv4 address, got \"" + o.controller_address + "\"");
   o.port = static_cast<std::uint16_t>(r.integer(b, p, "port", 49152, 0, 65535));
   o.mode = r.text(b, p, "mode", "send_only", {"send_only", "answer"}) == "answer" ? kuka_rsi::RsiMode::answer
                                                                                  : kuka_rsi::RsiMode::send_only;
@@ -175,7 +181,11 @@ void check_link_config(const DaemonConfig& c) {
 Links make_links(const DaemonConfig& c, PoseStore& store) {
   Links links;
   if (c.camera.driver == "aravis") {
-    links.camera = std::make_unique<AravisCamera>(aravis_options(c));
+    const AravisCameraOptions o = aravis_options(c);
+    links.camera = std::make_unique<AravisCamera>(o);
+    const CameraHostReport host = check_camera_host(o);
+    links.host_check = host.line();
+    for (const std::string& w : host.warnings) links.warnings.push_back("camera host check: " + w);
   } else {
     replay::ReplayCameraOptions o;
     o.expected_width = c.cell.camera.width;
@@ -183,7 +193,10 @@ Links make_links(const DaemonConfig& c, PoseStore& store) {
     links.camera = std::make_unique<replay::ReplayCamera>(replay_frames(c), o);
   }
   if (c.robot.driver == "rsi") {
-    links.pose_source = std::make_unique<kuka_rsi::RsiPoseSource>(rsi_options(c), store);
+    const kuka_rsi::RsiOptions o = rsi_options(c);
+    links.pose_source = std::make_unique<kuka_rsi::RsiPoseSource>(o, store);
+    if (o.controller_address.empty())
+      links.warnings.push_back("robot_link.rsi.controller_address is not set: the first sender is taken as the controller");
   } else if (c.robot.driver == "modbus") {
     links.pose_source = std::make_unique<kuka_modbus::ModbusPoseSource>(modbus_pose_options(c), store);
   } else {

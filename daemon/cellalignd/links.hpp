@@ -5,6 +5,7 @@
 
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "cellalign/daemon/config.hpp"
 #include "cellalign/ports/camera_port.hpp"
@@ -18,6 +19,9 @@ struct Links {
   std::unique_ptr<PoseSourcePort> pose_source;
   std::unique_ptr<PlcPort> plc;
   std::string realtime_note;  // why the RSI thread is not real-time, when it is not
+  // What the host gives the camera link (drivers/aravis host_check.hpp), logged at start.
+  std::string host_check;
+  std::vector<std::string> warnings;  // logged at start: host check findings, unsafe settings
 };
 
 // Validates every link block. Throws ConfigError.

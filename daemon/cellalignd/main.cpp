@@ -3,8 +3,9 @@
 //             50 ms and on change, heartbeat, sd_notify STATUS= and WATCHDOG=1;
 //   worker    the controller's operations (capture, detect, solve, persist);
 //   RSI / Modbus pose thread, PLC server thread, camera thread: owned by their drivers.
-// WATCHDOG=1 is sent only while the worker loop turns and the PLC server is up, so a hung
-// thread makes systemd restart the service. An invalid config exits with 78 (EX_CONFIG).
+// WATCHDOG=1 is sent only while every guarded loop progresses (worker, within its operation's
+// bound; PLC server; pose link; camera supervisor), so a hung thread makes systemd restart the
+// service. An invalid config exits with 78 (EX_CONFIG).
 #include <atomic>
 #include <cerrno>
 #include <csignal>
@@ -63,6 +64,14 @@ class Service {
     PoseSourcePort* source = links_.pose_source.get();
     ports.pose_link_status = [source] { return source->status(); };
     controller_ = std::make_unique<CellController>(config_, ports, store_, clock_);
+    // The watchdog test's fault hook (inert unless the variable is set; the unit never sets it).
+    if (const char* hang = std::getenv("CELLALIGN_FAULT_HANG_WORKER_MS")) {
+      const int ms = std::atoi(hang);
+      if (ms > 0) {
+        spdlog::warn("fault hook: every operation hangs the worker for {} ms (CELLALIGN_FAULT_HANG_WORKER_MS)", ms);
+        controller_->set_fault_hang_ms(ms);
+      }
+    }
   }
 
   ~Service() { stop(); }
@@ -72,6 +81,8 @@ class Service {
     if (const StoreResult r = store_.open(); !r.ok())
       spdlog::error("state directory unusable, every job command will fail with STORAGE_FAILED: {}", r.error);
     spdlog::info("{}", controller_->restore());
+    if (!links_.host_check.empty()) spdlog::info("{}", links_.host_check);
+    for (const std::string& w : links_.warnings) spdlog::warn("{}", w);
     if (!links_.camera->open())
       spdlog::warn("camera not reachable yet ({}); retrying in the background", links_.camera->status().last_error);
     if (!links_.pose_source->open()) {
@@ -137,15 +148,37 @@ class Service {
     }
   }
 
-  // Alive: the worker loop turned within the last 2 s and the PLC server is serving.
+  // Alive: every guarded loop made progress within its bound (docs/daemon.md, "Watchdog"):
+  // the worker (its loop turns every 100 ms when idle; inside an operation, until that
+  // operation's bound), the PLC server's poll loop, the pose link's receive loop and the camera
+  // supervisor. The first loop found stalled is logged once, by name.
   bool alive(HostTimeNs now) noexcept {
-    const std::uint64_t ticks = controller_->worker_ticks();
-    if (ticks != last_ticks_) {
-      last_ticks_ = ticks;
-      last_tick_change_ns_ = now;
+    constexpr HostTimeNs kLoopBound = 2'000'000'000;
+    // A connect attempt to an absent camera takes about 2.5 s, and waits for a running capture.
+    constexpr HostTimeNs kCameraBound = 20'000'000'000;
+    const char* stalled = nullptr;
+    const HostTimeNs op = controller_->operation_started_ns();
+    if (op != 0) {
+      const bool solving = controller_->machine_snapshot().operation() == JobOperation::solve;
+      const double bound_ms = solving ? config_.watchdog.solve_bound_ms : config_.watchdog.capture_bound_ms;
+      worker_guard_.changed_ns = now;  // the loop turns again once the operation ends
+      if (static_cast<double>(now - op) > bound_ms * 1e6) stalled = "worker (operation past its bound)";
+    } else if (!progressed(worker_guard_, controller_->worker_ticks(), now, kLoopBound)) {
+      stalled = "worker";
     }
-    const bool worker_ok = now - last_tick_change_ns_ < 2'000'000'000 || controller_->machine_snapshot().busy();
-    return worker_ok && links_.plc->status().state == LinkState::up;
+    const PlcServerStatus plc = links_.plc->status();
+    if (stalled == nullptr && (plc.state != LinkState::up || !progressed(plc_guard_, plc.loop_turns, now, kLoopBound)))
+      stalled = "PLC server";
+    if (stalled == nullptr && !progressed(pose_guard_, links_.pose_source->status().loop_turns, now, kLoopBound))
+      stalled = "pose link receive loop";
+    if (stalled == nullptr && !progressed(camera_guard_, links_.camera->status().loop_turns, now, kCameraBound))
+      stalled = "camera supervisor";
+    if (stalled != stalled_) {
+      if (stalled != nullptr) spdlog::error("watchdog: {} made no progress within its bound; WATCHDOG=1 withheld", stalled);
+      else spdlog::info("watchdog: every guarded loop progresses again");
+      stalled_ = stalled;
+    }
+    return stalled == nullptr;
   }
 
   bool busy() const { return controller_->machine_snapshot().busy(); }
@@ -168,8 +201,22 @@ class Service {
   std::thread worker_;
   std::atomic<bool> changed_{true};
   std::uint16_t heartbeat_ = 0;
-  HostTimeNs last_heartbeat_ns_ = 0, last_publish_ns_ = 0, last_tick_change_ns_ = 0;
-  std::uint64_t last_ticks_ = 0;
+  HostTimeNs last_heartbeat_ns_ = 0, last_publish_ns_ = 0;
+  struct Guard {
+    std::uint64_t last = 0;
+    HostTimeNs changed_ns = 0;
+  };
+  // True when `turns` moved within `bound_ns`. A loop still at 0 turns has no thread (a link
+  // without one, as the replay drivers): not guarded.
+  static bool progressed(Guard& g, std::uint64_t turns, HostTimeNs now, HostTimeNs bound_ns) noexcept {
+    if (g.changed_ns == 0 || turns != g.last) {
+      g.last = turns;
+      g.changed_ns = now;
+    }
+    return turns == 0 || now - g.changed_ns <= bound_ns;
+  }
+  Guard worker_guard_, plc_guard_, pose_guard_, camera_guard_;
+  const char* stalled_ = nullptr;
   bool stopped_ = false;
   bool plc_heartbeat_ok_ = true;
 };

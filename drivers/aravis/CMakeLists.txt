@@ -4,7 +4,7 @@ find_package(PkgConfig REQUIRED)
 pkg_check_modules(ARAVIS REQUIRED IMPORTED_TARGET aravis-0.8)
 
 add_library(cellalign_aravis STATIC ${CMAKE_CURRENT_SOURCE_DIR}/src/aravis_camera.cpp
-  ${CMAKE_CURRENT_SOURCE_DIR}/src/thread_probe.cpp)
+  ${CMAKE_CURRENT_SOURCE_DIR}/src/thread_probe.cpp ${CMAKE_CURRENT_SOURCE_DIR}/src/host_check.cpp)
 add_library(cellalign::aravis ALIAS cellalign_aravis)
 target_include_directories(cellalign_aravis PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(cellalign_aravis PUBLIC cellalign_core Threads::Threads

@@ -12,6 +12,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cerrno>
 #include <charconv>
 #include <cstring>
@@ -142,6 +143,7 @@ enum class CloseReason : std::uint8_t { peer, error, garbage, idle, frame_timeou
 
 struct ModbusPlcServer::Impl {
   PlcServerOptions options;
+  std::atomic<std::uint64_t> loop_turns{0};  // the poll loop's turns (watchdog)
   std::vector<AddressRule> allow;
   std::vector<AddressRule> writers;
   CommandHandler handler;
@@ -333,7 +335,9 @@ PlcCommandRegisters ModbusPlcServer::command_registers() const noexcept {
 PlcServerStatus ModbusPlcServer::status() const noexcept {
   try {
     const std::lock_guard lock(impl_->status_mutex);
-    return impl_->status;
+    PlcServerStatus s = impl_->status;
+    s.loop_turns = impl_->loop_turns.load(std::memory_order_relaxed);
+    return s;
   } catch (...) {
     return PlcServerStatus{};  // copying the strings ran out of memory
   }
@@ -390,6 +394,7 @@ void ModbusPlcServer::Impl::run() noexcept {
       fds.push_back(pollfd{c->fd, events, 0});
     }
     const int ready = ::poll(fds.data(), fds.size(), poll_timeout_ms(now));
+    loop_turns.fetch_add(1, std::memory_order_relaxed);
     if (ready < 0 && errno != EINTR) {
       set_error("poll: " + errno_text(errno));
       ::usleep(10'000);  // do not spin on a persistent poll error

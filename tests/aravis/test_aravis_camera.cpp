@@ -32,6 +32,8 @@ namespace {
 
 // Starts cellalign-fake-camera and waits for its `ready` line. Returns an empty string when it
 // listens, else why not (the caller skips: the port is taken by something outside this test).
+// Our own fake camera: a start that fails (a crash, a bad argument, the port held past the
+// retries) is a failure of the test, never a skip.
 std::string start_fake(t::ChildProcess& child, const std::filesystem::path& frames,
                        std::vector<std::string> extra = {}) {
   std::vector<std::string> argv{CELLALIGN_FAKE_CAMERA, "--frames", frames.string()};
@@ -116,7 +118,7 @@ TEST(AravisCamera, FakeCameraServesKnownFramesPixelExact) {
   t::TempDir dir("aravis-frames");
   const auto frames = t::write_frames(dir.path(), 3, 640, 480, 8);
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path()); !why.empty()) FAIL() << why;
 
   AravisCamera cam(loopback_options());
   ASSERT_TRUE(cam.open()) << cam.status().last_error;
@@ -155,7 +157,7 @@ TEST(AravisCamera, SelectsTheCameraBySerialNumberOrUserId) {
   const auto frames = t::write_frames(dir.path(), 1, 320, 240, 8);
   t::ChildProcess fake;
   if (const auto why = start_fake(fake, dir.path(), {"--serial", "CATEST7", "--user-id", "cell-cam"}); !why.empty())
-    GTEST_SKIP() << why;
+    FAIL() << why;
   for (const char* selector : {"CATEST7", "cell-cam", ""}) {
     auto o = loopback_options();
     o.camera = selector;
@@ -179,7 +181,7 @@ TEST(AravisCamera, Mono16FramesArrive16BitExact) {
   t::TempDir dir("aravis-frames16");
   const auto frames = t::write_frames(dir.path(), 2, 320, 200, 16);
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path()); !why.empty()) FAIL() << why;
 
   auto o = loopback_options();
   o.pixel_format = "Mono16";
@@ -209,7 +211,7 @@ TEST(AravisCamera, FramesOfTheOtherDepthArriveScaledExactly) {
         for (int x = 0; x < want.cols; ++x) want.at<std::uint8_t>(y, x) = static_cast<std::uint8_t>(frames[0].at<std::uint16_t>(y, x) >> 8);
     }
     t::ChildProcess fake;
-    if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+    if (const auto why = start_fake(fake, dir.path()); !why.empty()) FAIL() << why;
     auto o = loopback_options();
     o.pixel_format = depth == 8 ? "Mono16" : "Mono8";
     AravisCamera cam(o);
@@ -224,7 +226,7 @@ TEST(AravisCamera, RequestOrderServesTheFrameAskedForOnStdin) {
   t::TempDir dir("aravis-request");
   const auto frames = t::write_frames(dir.path(), 4, 256, 128, 8);
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path(), {"--order", "request"}); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path(), {"--order", "request"}); !why.empty()) FAIL() << why;
 
   AravisCamera cam(loopback_options());
   ASSERT_TRUE(cam.open()) << cam.status().last_error;
@@ -257,7 +259,7 @@ TEST(AravisCamera, AFrameLostWholeIsTriggeredAgain) {
   t::TempDir dir("aravis-retrigger");
   const auto frames = t::write_frames(dir.path(), 3, 256, 128, 8);
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path(), {"--order", "request"}); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path(), {"--order", "request"}); !why.empty()) FAIL() << why;
 
   auto o = loopback_options();
   o.retrigger_after = 300ms;
@@ -315,7 +317,7 @@ TEST(AravisCamera, StrayLoopbackTrafficWhileTheStreamIsBuiltDoesNotWedgeIt) {
   t::TempDir dir("aravis-stray");
   const auto frames = t::write_frames(dir.path(), 1, 2048, 1712, 8);  // the simulated cell's size
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path()); !why.empty()) FAIL() << why;
 
   const int sender = socket(AF_INET, SOCK_DGRAM, 0);
   ASSERT_GE(sender, 0);
@@ -367,7 +369,7 @@ TEST(AravisCamera, RegionCutsFromTheServedImage) {
   t::TempDir dir("aravis-region");
   const auto frames = t::write_frames(dir.path(), 1, 640, 480, 8);
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path()); !why.empty()) FAIL() << why;
 
   auto o = loopback_options();
   o.region = cellalign::AravisRegion{16, 8, 320, 240};
@@ -384,7 +386,7 @@ TEST(AravisCamera, ExpectedSizeMismatchRefusesToOpen) {
   t::TempDir dir("aravis-size");
   t::write_frames(dir.path(), 1, 320, 240, 8);
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path()); !why.empty()) FAIL() << why;
 
   auto o = loopback_options();
   o.expected_width = 2048;
@@ -400,7 +402,7 @@ TEST(AravisCamera, NothingServedIsATimeoutWithinTheDeadline) {
   t::write_frames(dir.path(), 1, 320, 240, 8);
   t::ChildProcess fake;
   // Every GVSP packet dropped: triggers are accepted, no frame ever arrives.
-  if (const auto why = start_fake(fake, dir.path(), {"--drop-ratio", "1"}); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path(), {"--drop-ratio", "1"}); !why.empty()) FAIL() << why;
 
   auto o = loopback_options();
   o.max_consecutive_timeouts = 100;  // this test is about the timeout, not the reconnect
@@ -423,7 +425,7 @@ TEST(AravisCamera, DroppedPacketsAreRejectedAsIncomplete) {
   const auto frames = t::write_frames(dir.path(), 1, 640, 480, 8);
   t::ChildProcess fake;
   // 3 % of the ~220 packets of each frame lost: practically every frame misses some.
-  if (const auto why = start_fake(fake, dir.path(), {"--drop-ratio", "0.03"}); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path(), {"--drop-ratio", "0.03"}); !why.empty()) FAIL() << why;
 
   auto o = loopback_options();
   o.max_consecutive_timeouts = 100;
@@ -451,7 +453,7 @@ TEST(AravisCamera, FramesThatDisagreeWithTheConfigurationAreWrongFormat) {
   t::TempDir dir("aravis-format");
   const auto frames = t::write_frames(dir.path(), 1, 320, 240, 8);
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path()); !why.empty()) FAIL() << why;
 
   AravisCamera cam(loopback_options());
   ASSERT_TRUE(cam.open()) << cam.status().last_error;
@@ -484,7 +486,7 @@ TEST(AravisCamera, RepeatedStreamTimeoutsRebuildTheLink) {
   t::TempDir dir("aravis-stall");
   t::write_frames(dir.path(), 1, 320, 240, 8);
   t::ChildProcess fake;
-  if (const auto why = start_fake(fake, dir.path(), {"--drop-ratio", "1"}); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path(), {"--drop-ratio", "1"}); !why.empty()) FAIL() << why;
 
   auto o = loopback_options();
   o.max_consecutive_timeouts = 2;
@@ -502,7 +504,7 @@ TEST(AravisCamera, CameraKilledAndRestartedIsLostThenRecovers) {
   t::TempDir dir("aravis-kill");
   const auto frames = t::write_frames(dir.path(), 2, 640, 480, 8);
   auto fake = std::make_unique<t::ChildProcess>();
-  if (const auto why = start_fake(*fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(*fake, dir.path()); !why.empty()) FAIL() << why;
 
   AravisCamera cam(loopback_options());
   ASSERT_TRUE(cam.open()) << cam.status().last_error;
@@ -523,7 +525,7 @@ TEST(AravisCamera, CameraKilledAndRestartedIsLostThenRecovers) {
   ASSERT_TRUE(saw_lost) << cam.status().last_error;
 
   fake = std::make_unique<t::ChildProcess>();
-  if (const auto why = start_fake(*fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(*fake, dir.path()); !why.empty()) FAIL() << why;
   ASSERT_TRUE(t::wait_until([&] { return cam.status().state == LinkState::up; }, 30s))
       << to_string(cam.status().state) << ": " << cam.status().last_error;
   EXPECT_GE(cam.status().reconnects, 1u);
@@ -542,7 +544,7 @@ TEST(AravisCamera, AbsentCameraComesUpWhenItAppears) {
   EXPECT_FALSE(cam.status().last_error.empty());
   EXPECT_EQ(cam.capture(200ms).status, CaptureStatus::link_lost);
 
-  if (const auto why = start_fake(fake, dir.path()); !why.empty()) GTEST_SKIP() << why;
+  if (const auto why = start_fake(fake, dir.path()); !why.empty()) FAIL() << why;
   ASSERT_TRUE(t::wait_until([&] { return cam.status().state == LinkState::up; }, 30s)) << cam.status().last_error;
   const auto r = cam.capture(kFrameTimeout);
   ASSERT_EQ(r.status, CaptureStatus::ok) << r.reason;

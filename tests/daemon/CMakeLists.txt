@@ -5,7 +5,9 @@ include(GoogleTest)
 # The sd_notify protocol of cellalignd against a NOTIFY_SOCKET the test owns, and the shipped
 # unit (systemd-analyze verify / security --offline, sysusers.d). Skip when systemd-analyze is absent.
 if(TARGET cellalignd)
-  add_executable(test_systemd_notify ${CMAKE_CURRENT_SOURCE_DIR}/test_systemd_notify.cpp)
+  add_executable(test_systemd_notify ${CMAKE_CURRENT_SOURCE_DIR}/test_systemd_notify.cpp
+    ${PROJECT_SOURCE_DIR}/daemon/cellalign/service_sandbox.cpp)
+  target_include_directories(test_systemd_notify PRIVATE ${PROJECT_SOURCE_DIR}/daemon/cellalign)
   target_link_libraries(test_systemd_notify PRIVATE GTest::gtest GTest::gtest_main nlohmann_json::nlohmann_json
     opencv_core opencv_imgcodecs Threads::Threads cellalign_warnings)
   target_compile_definitions(test_systemd_notify PRIVATE
@@ -14,7 +16,9 @@ if(TARGET cellalignd)
   add_dependencies(test_systemd_notify cellalignd)
   gtest_discover_tests(test_systemd_notify DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 120 LABELS systemd)
 
-  add_executable(test_service_unit ${CMAKE_CURRENT_SOURCE_DIR}/test_service_unit.cpp)
+  add_executable(test_service_unit ${CMAKE_CURRENT_SOURCE_DIR}/test_service_unit.cpp
+    ${PROJECT_SOURCE_DIR}/daemon/cellalign/service_sandbox.cpp)
+  target_include_directories(test_service_unit PRIVATE ${PROJECT_SOURCE_DIR}/daemon/cellalign)
   target_link_libraries(test_service_unit PRIVATE GTest::gtest GTest::gtest_main cellalign_warnings)
   target_compile_definitions(test_service_unit PRIVATE
     CELLALIGND="$<TARGET_FILE:cellalignd>"
@@ -42,7 +46,7 @@ if(TARGET cellalignd AND TARGET cellalign-fake-camera AND TARGET cellalign-robot
   find_package(PkgConfig REQUIRED)
   pkg_check_modules(E2E_MODBUS REQUIRED IMPORTED_TARGET libmodbus)
   add_library(cellalign_e2e_harness STATIC ${CMAKE_CURRENT_SOURCE_DIR}/harness.cpp
-    ${PROJECT_SOURCE_DIR}/daemon/cellalign/child_process.cpp)
+    ${PROJECT_SOURCE_DIR}/daemon/cellalign/child_process.cpp ${PROJECT_SOURCE_DIR}/daemon/cellalign/service_sandbox.cpp)
   target_include_directories(cellalign_e2e_harness PUBLIC ${CMAKE_CURRENT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/daemon/cellalign)
   target_link_libraries(cellalign_e2e_harness PUBLIC cellalign_daemon cellalign_core cellalign_sim PkgConfig::E2E_MODBUS
     Threads::Threads GTest::gtest PRIVATE cellalign_warnings)

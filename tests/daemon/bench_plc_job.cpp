@@ -6,6 +6,12 @@
 //            session.json and machine.json written atomically with fsync) before the ack.
 //   SOLVE    request_id written -> result published (the robust solve of the job, result.json
 //            and machine.json persisted).
+//   NEW_JOB  right after the last SOLVE: what an outside PLC waits for while the report of that
+//            SOLVE is written (off the worker; bar 500 ms).
+// The CAPTURE's stages come from the daemon's own record of each capture (the "timing_ms" of its
+// events.jsonl line): stillness wait, trigger to frame, pose wait, detection, frame write, pose
+// log wait, persistence. Bars (exit 1 when missed): CAPTURE p95 <= stillness window + 100 ms;
+// NEW_JOB after SOLVE <= 500 ms; no hidden camera retry.
 // The robot is positioned before each CAPTURE and has settled (not timed). The PLC polls the
 // state block every millisecond.
 //
@@ -17,6 +23,12 @@
 #include <string>
 #include <thread>
 #include <vector>
+
+#include <filesystem>
+#include <fstream>
+#include <map>
+
+#include <nlohmann/json.hpp>
 
 #include "harness.hpp"
 
@@ -51,6 +63,18 @@ double timed(PlcClient& plc, PlcCommandCode command, std::uint16_t point, std::u
     if (Clock::now() - t0 > 60s) throw std::runtime_error("no acknowledgement within 60 s");
     std::this_thread::sleep_for(1ms);
   }
+}
+
+// Each stage's times over the job's accepted captures (events.jsonl, docs/daemon.md).
+std::map<std::string, std::vector<double>> capture_stages(const std::filesystem::path& job) {
+  std::map<std::string, std::vector<double>> out;
+  std::ifstream in(job / "events.jsonl");
+  for (std::string line; std::getline(in, line);) {
+    const nlohmann::json e = nlohmann::json::parse(line, nullptr, false);
+    if (!e.is_object() || e.value("operation", "") != "CAPTURE" || e.value("result_code", -1) != 0) continue;
+    for (const auto& [stage, ms] : e.value("timing_ms", nlohmann::json::object()).items()) out[stage].push_back(ms.get<double>());
+  }
+  return out;
 }
 
 void row(const char* what, const std::vector<double>& v) {
@@ -95,6 +119,9 @@ int main(int argc, char** argv) {
       if (code != 0) std::fprintf(stderr, "SOLVE %d: %s\n", k, to_string(static_cast<ResultCode>(code)));
       solve_ms.push_back(ms);
     }
+    const std::filesystem::path solved = cellalign::daemon::newest_job_directory(cell.state_directory());
+    const double new_job_ms = timed(plc, PlcCommandCode::new_job, 0, code);
+    if (code != 0) std::fprintf(stderr, "NEW_JOB after SOLVE: %s\n", to_string(static_cast<ResultCode>(code)));
     const StateBlock s = plc.state();
     std::printf("bench_plc_job: cellalignd over loopback, fake GigE camera %s (2048 x 1712 Mono8), robot simulator over RSI,\n"
                 "state directory %s; %d captures (%d refused), %d solves of %u observations; PLC polls every 1 ms\n\n",
@@ -104,9 +131,21 @@ int main(int argc, char** argv) {
                 std::string(10, '-').c_str(), std::string(10, '-').c_str(), std::string(10, '-').c_str(),
                 std::string(10, '-').c_str());
     if (!capture_ms.empty()) row("CAPTURE (ms)", capture_ms);
+    for (const auto& [stage, v] : capture_stages(solved)) row(("  " + stage + " (ms)").c_str(), v);
     row("SOLVE (ms)", solve_ms);
-    std::printf("\nconfig: stillness window 200 ms, pose log 50 ms after the frame (waited for), frame timeout 3000 ms\n");
-    return refused == 0 ? 0 : 1;
+    row("NEW_JOB right after SOLVE (ms)", {new_job_ms});
+    const CaptureRetryTotals retries = cellalign::daemon::read_capture_retries(solved);
+    std::printf("\ncamera link: %llu re-triggers, %llu stream rebuilds in %llu captures\n",
+                static_cast<unsigned long long>(retries.retriggers), static_cast<unsigned long long>(retries.stream_rebuilds),
+                static_cast<unsigned long long>(retries.captures));
+    std::printf("config: stillness window 200 ms, pose log 50 ms after the frame (waited for), frame timeout 3000 ms\n");
+    bool ok = refused == 0;
+    const double capture_p95 = capture_ms.empty() ? 1e9 : percentile(capture_ms, 0.95);
+    std::printf("bar: CAPTURE p95 %.1f ms <= 300 ms (stillness window + 100): %s\n", capture_p95, capture_p95 <= 300 ? "met" : "MISSED");
+    std::printf("bar: NEW_JOB after SOLVE %.1f ms <= 500 ms: %s\n", new_job_ms, new_job_ms <= 500 ? "met" : "MISSED");
+    std::printf("bar: no hidden camera retry: %s\n", retries.retriggers + retries.stream_rebuilds == 0 ? "met" : "MISSED");
+    ok = ok && capture_p95 <= 300 && new_job_ms <= 500 && retries.retriggers + retries.stream_rebuilds == 0;
+    return ok ? 0 : 1;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "bench_plc_job: %s\n", e.what());
     return 1;

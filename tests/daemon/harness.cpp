@@ -319,7 +319,7 @@ OwnCell::OwnCell(const std::string& test_name, OwnCellOptions options)
                                   {"frame_timeout_ms", 3000}}},
                  {"robot_link",
                   {{"driver", "rsi"},
-                   {"rsi", {{"bind_address", "127.0.0.1"}, {"port", rsi_port}, {"mode", "answer"}, {"realtime", false}}},
+                   {"rsi", {{"bind_address", "127.0.0.1"}, {"controller_address", "127.0.0.1"}, {"port", rsi_port}, {"mode", "answer"}, {"realtime", false}}},
                    {"max_pose_age_ms", 100},
                    {"stillness", {{"window_ms", 200}, {"max_translation_mm", 0.01}, {"max_rotation_deg", 0.005}}}}},
                  {"plc", {{"bind_address", "127.0.0.1"}, {"port", plc_port_}}},
@@ -365,8 +365,33 @@ OwnCell::~OwnCell() {
   }
 }
 
+const cli::ServiceSandbox& unit_sandbox() {
+  static const cli::ServiceSandbox sandbox = [] {
+    cli::ServiceSandbox s = cli::shipped_unit_sandbox();
+    std::printf("cellalignd runs as the unit runs it: %s\n", s.describe().c_str());
+    return s;
+  }();
+  return sandbox;
+}
+
+void start_as_unit(cli::ChildProcess& daemon, const std::filesystem::path& config, const std::filesystem::path& state_directory,
+                   const std::filesystem::path& log) {
+  const cli::ServiceSandbox& sandbox = unit_sandbox();
+  cli::give_to_service_user(state_directory.string(), sandbox);
+  cli::let_service_read(config.string(), sandbox);
+  // The cell file the config names (the shared frame cache's, or the test's own).
+  const nlohmann::json doc = nlohmann::json::parse(files::read_file_bounded(config, 1u << 20));
+  if (doc.contains("cell_file")) {
+    std::filesystem::path cell = doc["cell_file"].get<std::string>();
+    if (cell.is_relative()) cell = config.parent_path() / cell;
+    cli::let_service_read(cell.string(), sandbox);
+  }
+  const cli::SandboxProgram program(sandbox);
+  daemon.start({tool("cellalignd"), "--config", config.string()}, log.string(), false, &program);
+}
+
 void OwnCell::start_daemon() {
-  daemon_.start({tool("cellalignd"), "--config", (dir_ / "config.json").string()}, (dir_ / "cellalignd.log").string(), false);
+  start_as_unit(daemon_, dir_ / "config.json", state_directory(), dir_ / "cellalignd.log");
   wait_daemon_up(30s);
 }
 
@@ -484,6 +509,20 @@ JobRun run_whole_job(PlcClient& plc, std::uint16_t job_number, std::size_t point
   run.after_solve = plc.run(PlcCommandCode::solve, 0, 0, 60s);
   run.solve_ms = std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
   return run;
+}
+
+// ---- hidden retries ----------------------------------------------------------------------------
+
+CaptureRetryTotals capture_retries(const std::filesystem::path& jobs_directory) {
+  CaptureRetryTotals t;
+  std::error_code ec;
+  for (std::filesystem::directory_iterator it(jobs_directory, ec), end; !ec && it != end; it.increment(ec)) {
+    const CaptureRetryTotals j = daemon::read_capture_retries(it->path());
+    t.captures += j.captures;
+    t.retriggers += j.retriggers;
+    t.stream_rebuilds += j.stream_rebuilds;
+  }
+  return t;
 }
 
 // ---- shell -----------------------------------------------------------------------------------

@@ -24,11 +24,13 @@
 
 #include <nlohmann/json.hpp>
 
+#include "cellalign/daemon/job_store.hpp"
 #include "cellalign/geometry.hpp"
 #include "cellalign/job.hpp"
 #include "cellalign/ports/plc_port.hpp"
 #include "cellalign/simulation.hpp"
 #include "child_process.hpp"
+#include "service_sandbox.hpp"
 
 typedef struct _modbus modbus_t;
 
@@ -57,6 +59,12 @@ class AddressLock {
  private:
   int fd_ = -1;
 };
+
+// cellalignd as its unit runs it (daemon/cellalign/service_sandbox.hpp): the sandbox, printed
+// once, and a start on `config` that first gives `state_directory` to the service user. Throws.
+const cli::ServiceSandbox& unit_sandbox();
+void start_as_unit(cli::ChildProcess& daemon, const std::filesystem::path& config, const std::filesystem::path& state_directory,
+                   const std::filesystem::path& log);
 
 // A fresh empty directory under the build tree for one test.
 std::filesystem::path scratch_directory(const std::string& test_name);
@@ -216,6 +224,12 @@ struct JobRun {
 };
 JobRun run_whole_job(PlcClient& plc, std::uint16_t job_number, std::size_t points, int rounds,
                      OwnCell* cell = nullptr);
+
+// What the camera link absorbed in the captures of every job under `jobs_directory`
+// (daemon::read_capture_retries of each). Hidden retries are faults that happened to recover:
+// the e2e tests and the soak require 0.
+using daemon::CaptureRetryTotals;
+CaptureRetryTotals capture_retries(const std::filesystem::path& jobs_directory);
 
 // Runs a shell command with a timeout already in it; returns exit status and output.
 int run_shell(const std::string& command, std::string& output);

@@ -185,6 +185,7 @@ int main(int argc, char** argv) {
     Resources after_warmup;
     std::vector<double> job_s;
     std::vector<Resources> per_job;  // after each job (idle)
+    CaptureRetryTotals retries;      // hidden retries of the camera link, every job
     do {
       const auto tj = SteadyClock::now();
       const std::uint16_t job_number = static_cast<std::uint16_t>(jobs % 60000 + 1);
@@ -218,6 +219,13 @@ int main(int argc, char** argv) {
       ++jobs;
       if (failed) ++jobs_failed;
       job_s.push_back(std::chrono::duration<double>(SteadyClock::now() - tj).count());
+      // Idle means the report of the job is written too (the report thread, after SOLVE).
+      const std::filesystem::path job_dir = cellalign::daemon::newest_job_directory(cell.state_directory());
+      for (int i = 0; i < 600 && !std::filesystem::exists(job_dir / "report.html"); ++i) std::this_thread::sleep_for(100ms);
+      const CaptureRetryTotals r = cellalign::daemon::read_capture_retries(job_dir);
+      retries.captures += r.captures;
+      retries.retriggers += r.retriggers;
+      retries.stream_rebuilds += r.stream_rebuilds;
       per_job.push_back(resources_of(daemon));
       if (jobs == 1) after_warmup = per_job.back();
     } while (SteadyClock::now() < deadline);
@@ -261,6 +269,7 @@ int main(int argc, char** argv) {
     line("RSI cycles sent by the controller", std::to_string(rsi_sent));
     line("RSI cycles unanswered in time (timeouts)", std::to_string(rsi_timeouts));
     line("  of which answered late", std::to_string(rsi_late));
+    line("camera re-triggers / stream rebuilds", std::to_string(retries.retriggers) + " / " + std::to_string(retries.stream_rebuilds));
     line("Modbus state reads", std::to_string(all.size()));
     line("Modbus errors", std::to_string(modbus_errors));
     line("Modbus response p50 (ms)", num(percentile(all, 0.50), 3));
@@ -281,6 +290,9 @@ int main(int argc, char** argv) {
 
     std::vector<std::string> broken;
     if (jobs_failed > 0 || captures_refused > 0) broken.push_back("jobs: " + first_failure);
+    if (retries.retriggers + retries.stream_rebuilds > 0)
+      broken.push_back("camera link: " + std::to_string(retries.retriggers) + " re-triggers, " + std::to_string(retries.stream_rebuilds) +
+                       " stream rebuilds in " + std::to_string(retries.captures) + " captures");
     if (modbus_errors > 0) broken.push_back("Modbus: " + std::to_string(modbus_errors) + " failed reads, first: " + modbus_first_error);
     if (heartbeat_gap > args.max_heartbeat_gap_ms) broken.push_back("heartbeat unchanged for " + num(heartbeat_gap, 0) + " ms");
     // A late answer is also a timeout of its cycle (the controller moved on without it).
@@ -293,7 +305,7 @@ int main(int argc, char** argv) {
     if (at_end.fds != after_warmup.fds)
       broken.push_back("open descriptors " + std::to_string(after_warmup.fds) + " -> " + std::to_string(at_end.fds));
     if (at_end.rss_kib < 0 || at_end.fds < 0) broken.push_back("cellalignd's /proc entry could not be read");
-    std::printf("\nbounds: every job solves within 1 mm; no Modbus error; heartbeat gap <= %.0f ms; RSI cycles unanswered in time <= %.2f %%;\n"
+    std::printf("\nbounds: every job solves within 1 mm; no hidden camera retry; no Modbus error; heartbeat gap <= %.0f ms; RSI cycles unanswered in time <= %.2f %%;\n"
                 "RSS growth after warm-up <= %.0f MiB; descriptors and threads unchanged after warm-up\n",
                 args.max_heartbeat_gap_ms, args.max_rsi_unanswered_pct, args.max_rss_growth_mib);
     for (const auto& b : broken) std::printf("FAILED: %s\n", b.c_str());

@@ -10,10 +10,12 @@
 #include <gtest/gtest.h>
 
 #include <cstdio>
+#include <filesystem>
 #include <fstream>
 #include <regex>
 #include <sstream>
 #include <thread>
+#include <vector>
 
 #include "cellalign/register_codec.hpp"
 #include "harness.hpp"
@@ -88,6 +90,25 @@ TEST(E2eJob, LibmodbusClientRunsWholeJobAgainstCellCommand) {
   // (Read through the same connection; a fresh snapshot, so compare the stable fields.)
   const StateBlock now = plc.state();
   EXPECT_EQ(now.sequence(), again.sequence());
+
+  // The job directory `cellalign cell` names replays to the same result (paths it prints open).
+  const std::filesystem::path jobs = cell.truth_line().at("jobs_directory").get<std::string>();
+  ASSERT_TRUE(jobs.is_absolute()) << jobs;
+  std::vector<std::filesystem::path> dirs;
+  for (const auto& e : std::filesystem::directory_iterator(jobs)) dirs.push_back(e.path());
+  ASSERT_EQ(dirs.size(), 1u) << jobs;
+  std::string out;
+  const int status = run_shell("cd / && timeout 300 " + tool("cellalign") + " replay " + dirs.front().string() + " 2>&1", out);
+  EXPECT_EQ(status, 0) << out;
+
+  // No capture needed a hidden retry of the camera link.
+  const CaptureRetryTotals retries = capture_retries(jobs);
+  std::printf("camera link retries over %llu captures: %llu re-triggers, %llu stream rebuilds\n",
+              static_cast<unsigned long long>(retries.captures), static_cast<unsigned long long>(retries.retriggers),
+              static_cast<unsigned long long>(retries.stream_rebuilds));
+  EXPECT_EQ(retries.captures, 24u);
+  EXPECT_EQ(retries.retriggers, 0u);
+  EXPECT_EQ(retries.stream_rebuilds, 0u);
 }
 
 // ---- mbpoll ---------------------------------------------------------------------------------

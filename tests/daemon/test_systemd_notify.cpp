@@ -14,6 +14,7 @@
 #include <poll.h>
 #include <signal.h>
 #include <sys/socket.h>
+#include <sys/stat.h>
 #include <sys/un.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -34,6 +35,8 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
+
+#include "service_sandbox.hpp"
 
 #ifndef CELLALIGND
 #error "CELLALIGND (path of the cellalignd executable) must be defined"
@@ -72,6 +75,8 @@ class NotifySocket {
     ::unlink(path.c_str());
     if (::bind(fd_, reinterpret_cast<sockaddr*>(&a), sizeof a) != 0)
       throw std::runtime_error("bind " + path.string() + ": " + std::strerror(errno));
+    // Writable by the service user, as systemd's own notify socket is (srwxrwxrwx).
+    ::chmod(path.c_str(), 0777);
     const int one = 1;
     ::setsockopt(fd_, SOL_SOCKET, SO_PASSCRED, &one, sizeof one);
     reader_ = std::thread([this] { read_loop(); });
@@ -185,9 +190,11 @@ class Daemon {
   Daemon(const Daemon&) = delete;
   Daemon& operator=(const Daemon&) = delete;
 
-  // Starts `cellalignd --config file` with the notify environment; output into log.
+  // Starts `cellalignd --config file` with the notify environment, as the unit runs it
+  // (service_sandbox.hpp: its user, capabilities, address families); output into log.
+  // `extra_env`: more VAR=value entries (the fault hook).
   void start(const fs::path& config, const fs::path& notify_socket, const fs::path& log, WatchdogPid watchdog_pid,
-             std::uint64_t watchdog_usec = 1'000'000) {
+             std::uint64_t watchdog_usec = 1'000'000, const std::vector<std::string>& extra_env = {}) {
     // Everything the child needs is built before fork(): after it only async-signal-safe calls.
     std::vector<std::string> env_strings;
     for (char** e = environ; *e != nullptr; ++e) {
@@ -198,6 +205,7 @@ class Daemon {
     }
     env_strings.push_back("NOTIFY_SOCKET=" + notify_socket.string());
     env_strings.push_back("WATCHDOG_USEC=" + std::to_string(watchdog_usec));
+    for (const std::string& e : extra_env) env_strings.push_back(e);
     // sd_watchdog_enabled(): WATCHDOG_PID unset means "any process"; set, it must be getpid().
     constexpr std::size_t kNoSlot = static_cast<std::size_t>(-1);
     std::size_t pid_slot = kNoSlot;  // the entry the child fills with its own pid
@@ -214,6 +222,9 @@ class Daemon {
     char* argv[] = {exe.data(), flag.data(), file.data(), nullptr};
     const int out = ::open(log.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
     if (out < 0) throw std::runtime_error("cannot open " + log.string());
+    static const cellalign::cli::ServiceSandbox sandbox = cellalign::cli::shipped_unit_sandbox();
+    cellalign::cli::give_to_service_user((config.parent_path() / "state").string(), sandbox);
+    const cellalign::cli::SandboxProgram unit(sandbox);
 
     const pid_t pid = ::fork();
     if (pid < 0) throw std::runtime_error("fork failed");
@@ -234,6 +245,7 @@ class Daemon {
       sigset_t none;
       sigemptyset(&none);
       ::sigprocmask(SIG_SETMASK, &none, nullptr);
+      unit.apply_in_child();
       ::execve(argv[0], argv, envp.data());
       ::_exit(127);
     }
@@ -288,9 +300,9 @@ int free_tcp_port() {
   return port;
 }
 
-// Reads input registers 0..3 of the state block (function 04); returns the heartbeat
-// (register 3), or nullopt when the server does not answer within 1 s.
-std::optional<std::uint16_t> read_heartbeat(int port) {
+// One Modbus TCP request to the daemon on loopback; the reply's first `expected` bytes, or
+// nullopt when the server does not answer them within 1 s.
+std::optional<std::vector<std::uint8_t>> modbus_exchange(int port, const std::vector<std::uint8_t>& request, std::size_t expected) {
   const int fd = ::socket(AF_INET, SOCK_STREAM | SOCK_CLOEXEC | SOCK_NONBLOCK, 0);
   if (fd < 0) return std::nullopt;
   struct Closer {
@@ -308,24 +320,44 @@ std::optional<std::uint16_t> read_heartbeat(int port) {
   socklen_t len = sizeof err;
   ::getsockopt(fd, SOL_SOCKET, SO_ERROR, &err, &len);
   if (err != 0) return std::nullopt;
-  // MBAP: transaction 0x0107, protocol 0, length 6, unit 1; PDU: 04, address 0, quantity 4.
-  const std::uint8_t request[] = {0x01, 0x07, 0x00, 0x00, 0x00, 0x06, 0x01, 0x04, 0x00, 0x00, 0x00, 0x04};
-  if (::send(fd, request, sizeof request, MSG_NOSIGNAL) != static_cast<ssize_t>(sizeof request)) return std::nullopt;
-  std::uint8_t reply[64];
+  if (::send(fd, request.data(), request.size(), MSG_NOSIGNAL) != static_cast<ssize_t>(request.size())) return std::nullopt;
+  std::vector<std::uint8_t> reply(256);
   std::size_t got = 0;
   const auto deadline = Clock::now() + 1s;
-  constexpr std::size_t kExpected = 7 + 2 + 8;  // MBAP, function + byte count, 4 registers
-  while (got < kExpected) {
+  while (got < expected) {
     const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(deadline - Clock::now()).count();
     if (left <= 0) return std::nullopt;
     pollfd q{fd, POLLIN, 0};
     if (::poll(&q, 1, static_cast<int>(left)) != 1) return std::nullopt;
-    const ssize_t n = ::recv(fd, reply + got, sizeof reply - got, 0);
+    const ssize_t n = ::recv(fd, reply.data() + got, reply.size() - got, 0);
     if (n <= 0) return std::nullopt;
     got += static_cast<std::size_t>(n);
   }
-  if (reply[0] != 0x01 || reply[1] != 0x07 || reply[7] != 0x04 || reply[8] != 8) return std::nullopt;
-  return static_cast<std::uint16_t>((reply[9 + 6] << 8) | reply[9 + 7]);
+  reply.resize(got);
+  return reply;
+}
+
+// Reads input registers 0..3 of the state block (function 04); returns the heartbeat
+// (register 3), or nullopt when the server does not answer within 1 s.
+std::optional<std::uint16_t> read_heartbeat(int port) {
+  // MBAP: transaction 0x0107, protocol 0, length 6, unit 1; PDU: 04, address 0, quantity 4.
+  const auto reply = modbus_exchange(port, {0x01, 0x07, 0x00, 0x00, 0x00, 0x06, 0x01, 0x04, 0x00, 0x00, 0x00, 0x04}, 7 + 2 + 8);
+  if (!reply) return std::nullopt;
+  const std::vector<std::uint8_t>& r = *reply;
+  if (r[0] != 0x01 || r[1] != 0x07 || r[7] != 0x04 || r[8] != 8) return std::nullopt;
+  return static_cast<std::uint16_t>((r[9 + 6] << 8) | r[9 + 7]);
+}
+
+// Writes the command block (holding 0..3: command, request_id, point, job) in one request
+// (function 16), as a cyclic PLC does; true when the server acknowledged the write.
+bool send_command(int port, std::uint16_t command, std::uint16_t request_id, std::uint16_t point, std::uint16_t job) {
+  std::vector<std::uint8_t> q{0x02, 0x01, 0x00, 0x00, 0x00, 0x0f, 0x01, 0x10, 0x00, 0x00, 0x00, 0x04, 0x08};
+  for (const std::uint16_t v : {command, request_id, point, job}) {
+    q.push_back(static_cast<std::uint8_t>(v >> 8));
+    q.push_back(static_cast<std::uint8_t>(v & 0xff));
+  }
+  const auto reply = modbus_exchange(port, q, 12);
+  return reply && (*reply)[7] == 0x10;
 }
 
 // ---- the fixture: a replay cell in a temporary directory --------------------------------
@@ -336,6 +368,7 @@ class NotifyTest : public ::testing::Test {
     char tmpl[] = "/tmp/cellalign-notify-XXXXXX";
     ASSERT_NE(::mkdtemp(tmpl), nullptr);
     dir_ = tmpl;
+    ::chmod(tmpl, 0755);  // the daemon runs as the service user
     fs::create_directories(dir_ / "frames");
     // One small frame: the daemon only needs it to open the replay camera (no capture here).
     cv::Mat frame(48, 64, CV_8UC1, cv::Scalar(128));
@@ -371,8 +404,8 @@ class NotifyTest : public ::testing::Test {
     }
   }
 
-  void write_config(const fs::path& file, const std::string& level) const {
-    const json config = {
+  void write_config(const fs::path& file, const std::string& level, const json& patch = json::object()) const {
+    json config = {
         {"format", "cellalign.config/1"},
         {"cell_file", "cell.json"},
         {"camera_link", {{"driver", "replay"}, {"replay", {{"directory", "frames"}}}}},
@@ -380,15 +413,16 @@ class NotifyTest : public ::testing::Test {
         {"plc", {{"bind_address", "127.0.0.1"}, {"port", port_}}},
         {"storage", {{"state_directory", (dir_ / "state").string()}, {"keep_jobs", 3}}},
         {"log", {{"level", level}}}};
+    config.merge_patch(patch);
     // Atomic replacement, as an editor or config management would do it.
     const fs::path tmp = file.string() + ".tmp";
     std::ofstream(tmp) << config.dump(2) << "\n";
     fs::rename(tmp, file);
   }
 
-  void start(WatchdogPid watchdog_pid = WatchdogPid::child) {
+  void start(WatchdogPid watchdog_pid = WatchdogPid::child, const std::vector<std::string>& extra_env = {}) {
     daemon_ = std::make_unique<Daemon>();
-    daemon_->start(dir_ / "config.json", dir_ / "notify.sock", dir_ / "cellalignd.log", watchdog_pid);
+    daemon_->start(dir_ / "config.json", dir_ / "notify.sock", dir_ / "cellalignd.log", watchdog_pid, 1'000'000, extra_env);
   }
 
   // Waits for READY=1 (from message index `from`); returns its index.
@@ -529,6 +563,25 @@ TEST_F(NotifyTest, UnsetWatchdogPidStillPings) {
   expect_ready();
   ASSERT_FALSE(HasFailure());
   EXPECT_GE(watchdogs_during(2s), 3u);
+}
+
+// A worker hung inside an operation: the fault hook makes every operation sleep 30 s, the bound
+// is 1.5 s. Within WatchdogSec (1 s here) after the bound the pings stop, while the PLC server
+// still answers (the hang is the worker's alone).
+TEST_F(NotifyTest, AWorkerHungPastItsBoundStopsThePings) {
+  write_config(dir_ / "config.json", "info", {{"watchdog", {{"capture_bound_ms", 1500}}}});
+  start(WatchdogPid::child, {"CELLALIGN_FAULT_HANG_WORKER_MS=30000"});
+  expect_ready();
+  ASSERT_FALSE(HasFailure());
+  EXPECT_GE(watchdogs_during(2s), 3u);  // idle: the worker loop turns
+  ASSERT_TRUE(send_command(port_, 1, 1, 0, 7)) << "NEW_JOB not written";
+  const auto sent = Clock::now();
+  // Pings may go on until the bound (1.5 s) has passed; none from then + one ping period on.
+  std::this_thread::sleep_until(sent + 1500ms + 400ms);
+  const std::size_t from = socket_->size();
+  std::this_thread::sleep_until(sent + 1500ms + 400ms + 1s);
+  EXPECT_EQ(socket_->count_line("WATCHDOG=1", from), 0u) << "pings went on with the worker hung";
+  expect_plc_alive();
 }
 
 }  // namespace

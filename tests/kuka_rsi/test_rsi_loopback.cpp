@@ -18,6 +18,7 @@
 #include <functional>
 #include <string>
 #include <thread>
+#include <vector>
 
 #include "sim_process.hpp"
 
@@ -241,13 +242,15 @@ TEST(RsiLoopback, ControllerStopsAfterSuccessiveTimeouts) {
 // A raw UDP peer playing a misbehaving controller.
 class RawPeer {
  public:
-  RawPeer() {
+  // `from`: the source address (any 127.0.0.0/8 address is local on Linux' loopback).
+  explicit RawPeer(const char* from = "127.0.0.1") {
     fd_ = ::socket(AF_INET, SOCK_DGRAM | SOCK_CLOEXEC, 0);
     sockaddr_in a{};
     a.sin_family = AF_INET;
-    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-    ::bind(fd_, reinterpret_cast<sockaddr*>(&a), sizeof a);
+    ::inet_pton(AF_INET, from, &a.sin_addr);
+    bound_ = ::bind(fd_, reinterpret_cast<sockaddr*>(&a), sizeof a) == 0;
   }
+  bool bound() const { return bound_; }
   ~RawPeer() { ::close(fd_); }
   void send(std::uint16_t port, const std::string& payload) {
     sockaddr_in a{};
@@ -267,6 +270,7 @@ class RawPeer {
 
  private:
   int fd_ = -1;
+  bool bound_ = false;
 };
 
 std::string rob(std::uint64_t ipoc, double x = 500) {
@@ -447,6 +451,61 @@ TEST(RsiLifecycle, RealtimeIsReportedEitherWay) {
   // Granted (root with CAP_SYS_NICE) or a reason: exactly one of the two.
   EXPECT_NE(rsi.status().realtime, !rsi.realtime_problem().empty()) << rsi.realtime_problem();
   rsi.stop();
+}
+
+}  // namespace
+}  // namespace cellalign::kuka_rsi
+
+namespace cellalign::kuka_rsi {
+namespace {
+
+// Poses from anyone but the controller never reach the store: the robot (the simulator, from
+// 127.0.0.1) streams while an injector on 127.0.0.2 sends far-ahead IPOCs with another pose.
+void expect_injection_refused(RsiOptions o) {
+  PoseStore store;
+  RsiPoseSource rsi(o, store);
+  ASSERT_TRUE(rsi.open());
+  ASSERT_TRUE(rsi.start());
+  SimProcess sim({"--target", target_of(rsi), "--start", "800,100,900,170,-10,175"});
+  ASSERT_TRUE(sim.wait_for("ready", 5000));
+  ASSERT_TRUE(eventually([&] { return store.samples_pushed() >= 10; }));
+  RawPeer injector("127.0.0.2");
+  ASSERT_TRUE(injector.bound()) << "cannot bind 127.0.0.2 on this loopback";
+  constexpr int kInjected = 200;
+  for (int i = 0; i < kInjected; ++i) {
+    injector.send(rsi.bound_port(), rob(4'000'000'000ull + 4ull * static_cast<std::uint64_t>(i), 1234.5));
+    std::this_thread::sleep_for(std::chrono::milliseconds(1));
+  }
+  ASSERT_TRUE(eventually([&] { return rsi.statistics().foreign >= kInjected; }));
+  const std::uint64_t pushed = store.samples_pushed();
+  ASSERT_TRUE(eventually([&] { return store.samples_pushed() > pushed + 10; }));  // the robot goes on
+  // Every sample in the store is the robot's pose (the injected one is 734 mm away in X).
+  const Transform expected = expected_base_from_flange({800, 100, 900, 170, -10, 175});
+  std::vector<PoseSample> samples;
+  ASSERT_GT(store.samples_between(0, now_ns(), samples), 10u);
+  for (const PoseSample& sample : samples) expect_pose(sample, expected);
+  const RsiStatistics st = rsi.statistics();
+  EXPECT_EQ(st.foreign, static_cast<std::uint64_t>(kInjected));
+  EXPECT_EQ(st.resyncs, 0u);
+  EXPECT_LT(st.last_ipoc, 4'000'000'000ull);
+  sim.quit(3000);
+}
+
+TEST(RsiSender, OnlyTheConfiguredControllerIsAccepted) {
+  RsiOptions o = options(RsiMode::send_only);
+  o.controller_address = "127.0.0.1";
+  expect_injection_refused(o);
+}
+
+TEST(RsiSender, WithoutAConfiguredAddressTheFirstSenderIsTheController) {
+  expect_injection_refused(options(RsiMode::send_only));
+}
+
+TEST(RsiSender, AControllerAddressThatIsNotIpv4IsRefused) {
+  PoseStore store;
+  RsiOptions o = options(RsiMode::send_only);
+  o.controller_address = "robot.local";
+  EXPECT_THROW(RsiPoseSource(o, store), std::invalid_argument);
 }
 
 }  // namespace

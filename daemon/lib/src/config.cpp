@@ -54,7 +54,7 @@ DaemonConfig parse_config(const std::string& text, const std::filesystem::path& 
   if (r.text(doc, "", "format", "") != "cellalign.config/1")
     r.fail("format", "expected \"cellalign.config/1\", got " + (doc.contains("format") ? config_preview(doc["format"]) : "nothing"));
   r.check_keys(doc, "", {"format", "cell", "cell_file", "camera_link", "robot_link", "plc", "solver", "tolerances",
-                         "storage", "capture", "log"});
+                         "storage", "capture", "watchdog", "log"});
 
   DaemonConfig c;
   c.file = file;
@@ -175,11 +175,24 @@ DaemonConfig parse_config(const std::string& text, const std::filesystem::path& 
   const json& cap = r.object(doc, "", "capture");
   c.still_wait_ms = r.number(cap, "capture", "still_wait_ms", 1500, 0, 60000);
 
+  // How long one operation may hold the worker before the watchdog counts it hung.
+  const json& wd = r.object(doc, "", "watchdog");
+  r.check_keys(wd, "watchdog", {"capture_bound_ms", "solve_bound_ms"});
+  c.watchdog.capture_bound_ms = r.number(wd, "watchdog", "capture_bound_ms", c.watchdog.capture_bound_ms, 500, 600000);
+  c.watchdog.solve_bound_ms = r.number(wd, "watchdog", "solve_bound_ms", c.watchdog.solve_bound_ms, 500, 3600000);
+
   const json& log = r.object(doc, "", "log");
   c.log_level = r.text(log, "log", "level", "info", {"trace", "debug", "info", "warn", "error"});
   return c;
 }
 
-DaemonConfig load_config(const std::filesystem::path& file) { return parse_config(read_bounded(file), file); }
+// Absolute first: the relative paths inside resolve against the file's folder, whatever the
+// daemon's working directory is (systemd starts it in /).
+DaemonConfig load_config(const std::filesystem::path& file) {
+  std::error_code ec;
+  std::filesystem::path absolute = std::filesystem::absolute(file, ec);
+  if (ec) absolute = file;
+  return parse_config(read_bounded(absolute), absolute.lexically_normal());
+}
 
 }  // namespace cellalign::daemon

@@ -6,8 +6,10 @@
 #include <cstdio>
 #include <ctime>
 #include <filesystem>
+#include <optional>
 #include <thread>
 
+#include <spdlog/fmt/fmt.h>
 #include <spdlog/spdlog.h>
 
 #include "cellalign/daemon/report.hpp"
@@ -95,7 +97,13 @@ json job_session_document(const DaemonConfig& config, const JobMachine& machine)
 }
 
 CellController::CellController(const DaemonConfig& config, ControllerPorts ports, JobStore& store, Clock& clock)
-    : config_(config), ports_(std::move(ports)), store_(store), clock_(clock), machine_(machine_options(config)) {}
+    : config_(config),
+      ports_(std::move(ports)),
+      store_(store),
+      clock_(clock),
+      machine_(machine_options(config)),
+      log_thread_(std::make_unique<TaskThread>("cellalign-log")),
+      report_thread_(std::make_unique<TaskThread>("cellalign-report", 10, true)) {}
 
 CellController::~CellController() { stop(); }
 
@@ -236,6 +244,9 @@ bool CellController::run_pending() noexcept {
 void CellController::run(const Pending& p) noexcept {
   std::string detail;
   ResultCode code = ResultCode::internal;
+  capture_retries_ = {};
+  operation_started_ns_.store(std::max<HostTimeNs>(1, clock_.now()), std::memory_order_relaxed);
+  if (fault_hang_ms_ > 0) std::this_thread::sleep_for(std::chrono::milliseconds(fault_hang_ms_));
   try {
     switch (p.decision.start) {
       case JobOperation::new_job: code = do_new_job(p, detail); break;
@@ -259,21 +270,39 @@ void CellController::run(const Pending& p) noexcept {
       }
     }
   }
+  operation_started_ns_.store(0, std::memory_order_relaxed);
   std::uint32_t serial = 0;
   {
     std::lock_guard lock(mutex_);
     serial = machine_.job_serial();
     last_record_ = CommandRecord{p.command, p.decision.start, code, detail};
   }
-  log_event(p, code, detail, serial);
+  log_event(p, code, detail, serial, p.decision.start == JobOperation::capture ? &capture_retries_ : nullptr);
   changed();
-  // The report for people, after the PLC has its answer (it reads every frame back from disk).
+  // The report for people, after the PLC has its answer, off the worker: queued behind the
+  // SOLVE's event on the log thread (the report reads events.jsonl), then written on the report
+  // thread, so the next command never waits for it.
   if (p.decision.start == JobOperation::solve && serial != 0) {
-    ReportOptions options;
-    options.software_version = CELLALIGN_VERSION;
-    const std::string error = write_alignment_report(store_.job_directory(serial), options);
-    if (!error.empty()) spdlog::warn("job report not written: {}", error);
+    const std::filesystem::path job = store_.job_directory(serial);
+    TaskThread* reports = report_thread_.get();
+    log_thread_->post([reports, job] {
+      reports->post([job] {
+        ReportOptions options;
+        options.software_version = CELLALIGN_VERSION;
+        const std::string error = write_alignment_report(job, options);
+        if (!error.empty()) spdlog::warn("job report not written: {}", error);
+      });
+    });
   }
+}
+
+bool CellController::wait_background_idle(std::chrono::milliseconds timeout) const noexcept {
+  const auto deadline = std::chrono::steady_clock::now() + timeout;
+  const auto left = [&] {
+    return std::chrono::duration_cast<std::chrono::milliseconds>(deadline - std::chrono::steady_clock::now());
+  };
+  // The log thread first: it may still hand a report to the report thread.
+  return log_thread_->wait_idle(left()) && report_thread_->wait_idle(left()) && log_thread_->idle();
 }
 
 std::string CellController::persist(const JobMachine& m, std::uint32_t serial) {
@@ -334,6 +363,9 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
 
   // 1. The pose link must be fresh and the robot still (waiting up to still_wait_ms to settle).
   HostTimeNs now = clock_.now();
+  CaptureRetries& facts = capture_retries_;
+  const auto ms_since = [&](HostTimeNs t0) { return static_cast<double>(clock_.now() - t0) * 1e-6; };
+  const HostTimeNs t_start = now;
   if (!poses.fresh(now, rc.max_pose_age_ms)) return refuse(ResultCode::pose_stale, "no robot pose newer than max_pose_age_ms");
   const HostTimeNs wait_until = now + ns_from_ms(config_.still_wait_ms);
   StillnessReport still = poses.stillness(now, rc.stillness);
@@ -350,15 +382,17 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
     return refuse(ResultCode::robot_moving, why);
   }
 
-  // 2. The frame.
+  facts.stillness_wait_ms = ms_since(t_start);
+  // 2. The frame. What the link absorbed to get it (re-triggers, stream rebuilds) goes into the
+  // capture's event and log line (log_event), so a retry that hides a fault shows
+  // (docs/daemon.md, "Hidden retries").
   const CameraStatus camera_before = ports_.camera->status();
+  const HostTimeNs t_trigger = clock_.now();
   CaptureResult frame = ports_.camera->capture(std::chrono::milliseconds(static_cast<std::int64_t>(config_.camera.frame_timeout_ms)));
   const CameraStatus camera_after = ports_.camera->status();
-  if (const std::uint64_t again = camera_after.retriggers - camera_before.retriggers; again > 0)
-    spdlog::warn("camera: nothing answered the trigger of point {}; triggered {} more time(s)", point, again);
-  if (const std::uint64_t rebuilt = camera_after.stream_rebuilds - camera_before.stream_rebuilds; rebuilt > 0)
-    spdlog::warn("camera: the receive stream took the frame of point {} without yielding it; rebuilt it {} time(s)",
-                 point, rebuilt);
+  facts.trigger_to_frame_ms = ms_since(t_trigger);
+  facts.retriggers = camera_after.retriggers - camera_before.retriggers;
+  facts.stream_rebuilds = camera_after.stream_rebuilds - camera_before.stream_rebuilds;
   if (frame.status != CaptureStatus::ok)
     return refuse(code_of(frame.status), std::string("camera: ") + to_string(frame.status) + ": " + frame.reason);
   const HostTimeNs t_frame = frame.frame.host_time_ns;
@@ -366,6 +400,7 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
   // 3. The pose at the frame's time, and still at that time too. Interpolate between the
   // samples either side of the frame: wait for the first one after it (a replay then finds the
   // very same two neighbours).
+  const HostTimeNs t_pose = clock_.now();
   for (const HostTimeNs until = t_frame + ns_from_ms(rc.max_pose_gap_ms);;) {
     const std::optional<PoseSample> newest = poses.latest();
     if ((newest && newest->host_time_ns > t_frame) || clock_.now() >= until) break;
@@ -382,8 +417,11 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
     return refuse(ResultCode::robot_moving, why);
   }
 
+  facts.pose_wait_ms = ms_since(t_pose);
   // 4. Detection.
+  const HostTimeNs t_detect = clock_.now();
   const DetectionReport det = detect_target(frame.frame.image.view(), config_.detection);
+  facts.detection_ms = ms_since(t_detect);
 
   // 5. Persist the frame and the pose stream whatever the detector said (nothing is lost).
   std::uint32_t attempt = 0, serial = 0;
@@ -395,11 +433,15 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
   const std::string name = capture_name(attempt, point);
   const std::string frame_file = "frames/" + name + ".png";
   const std::string pose_file = "poses/" + name + ".jsonl";
+  const HostTimeNs t_write = clock_.now();
   std::string error = store_.write_frame_png(serial, frame_file, frame.frame.image).error;
+  facts.frame_write_ms = ms_since(t_write);
+  const HostTimeNs t_persist = clock_.now();
   if (error.empty()) {
     // Wait for the samples after the frame to arrive, then log the window around it.
     const HostTimeNs t_end = t_frame + ns_from_ms(config_.storage.pose_log_after_ms);
     while (clock_.now() < t_end && poses.fresh(clock_.now(), rc.max_pose_age_ms)) clock_.sleep_ms(5);
+    facts.pose_log_wait_ms = ms_since(t_persist);
     std::vector<PoseSample> window;
     poses.samples_between(t_frame - ns_from_ms(config_.storage.pose_log_before_ms), t_end, window);
     std::string text;
@@ -445,6 +487,7 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
   error = write_session(next, serial);
   if (error.empty()) error = persist(next, serial);
   if (!error.empty()) return refuse(ResultCode::storage_failed, "cannot persist the capture: " + error, d.centre_px, d.quality);
+  facts.persist_ms = ms_since(t_persist) - facts.pose_log_wait_ms;
   std::lock_guard lock(mutex_);
   machine_ = std::move(next);
   char line[200];
@@ -562,31 +605,58 @@ ResultCode CellController::do_abort(const Pending&, std::string& detail) {
   return ResultCode::ok;
 }
 
-void CellController::log_event(const Pending& p, ResultCode code, const std::string& detail, std::uint32_t serial) noexcept {
+// Called on the PLC server's thread (commands answered at once) and on the worker: the line and
+// the event are built here, written on the log thread (the journal, events.jsonl and its
+// fdatasync), so neither caller waits on I/O.
+void CellController::log_event(const Pending& p, ResultCode code, const std::string& detail, std::uint32_t serial,
+                               const CaptureRetries* retries) noexcept {
   try {
     const JobMachine m = machine_snapshot();
     const char* op = p.decision.start == JobOperation::none
-                         ? (p.command.command == 5 ? "CLEAR_ERROR" : "COMMAND")
+                         ? (p.command.command == static_cast<std::uint16_t>(PlcCommandCode::clear_error) ? "CLEAR_ERROR" : "COMMAND")
                          : to_string(p.decision.start);
-    if (code == ResultCode::ok)
-      spdlog::info("job {} {} request {} point {}: {} {}", m.job_number(), op, p.command.request_id, p.command.point_number,
-                   to_string(code), detail);
-    else
-      spdlog::warn("job {} {} request {} point {}: {} {}", m.job_number(), op, p.command.request_id, p.command.point_number,
-                   to_string(code), detail);
+    const bool ok = code == ResultCode::ok;
+    std::string line = fmt::format("job {} {} request {} point {}: {} {}", m.job_number(), op, p.command.request_id,
+                                   p.command.point_number, to_string(code), detail);
+    std::optional<json> event;
     if (serial != 0 && m.has_job()) {
-      store_.append_event(serial, {{"request_id", p.command.request_id},
-                                   {"command", p.command.command},
-                                   {"point_number", p.command.point_number},
-                                   {"job_number", p.command.job_number},
-                                   {"operation", to_string(p.decision.start)},
-                                   {"result_code", static_cast<int>(code)},
-                                   {"result", to_string(code)},
-                                   {"detail", detail},
-                                   {"time_ns", clock_.now()}});
+      event = json{{"request_id", p.command.request_id},
+                   {"command", p.command.command},
+                   {"point_number", p.command.point_number},
+                   {"job_number", p.command.job_number},
+                   {"operation", to_string(p.decision.start)},
+                   {"result_code", static_cast<int>(code)},
+                   {"result", to_string(code)},
+                   {"detail", detail},
+                   {"time_ns", clock_.now()}};
+      if (retries != nullptr) {
+        (*event)["retriggers"] = retries->retriggers;
+        (*event)["stream_rebuilds"] = retries->stream_rebuilds;
+        json timing = json::object();
+        const std::pair<const char*, double> stages[] = {
+            {"stillness_wait", retries->stillness_wait_ms}, {"trigger_to_frame", retries->trigger_to_frame_ms},
+            {"pose_wait", retries->pose_wait_ms},           {"detection", retries->detection_ms},
+            {"frame_write", retries->frame_write_ms},       {"pose_log_wait", retries->pose_log_wait_ms},
+            {"persist", retries->persist_ms}};
+        for (const auto& [stage, ms] : stages)
+          if (ms >= 0) timing[stage] = std::round(ms * 1000.0) / 1000.0;
+        (*event)["timing_ms"] = std::move(timing);
+      }
     }
+    if (retries != nullptr && (retries->retriggers != 0 || retries->stream_rebuilds != 0))
+      line += fmt::format(" (camera link retried: {} re-trigger(s), {} stream rebuild(s))", retries->retriggers, retries->stream_rebuilds);
+    JobStore* store = &store_;
+    const bool posted = log_thread_->post([store, ok, serial, line = std::move(line), event = std::move(event)] {
+      if (ok) spdlog::info("{}", line);
+      else spdlog::warn("{}", line);
+      if (event) {
+        if (const StoreResult r = store->append_event(serial, *event); !r.ok()) spdlog::warn("event not recorded: {}", r.error);
+      }
+    });
+    if (!posted) dropped_events_.fetch_add(1, std::memory_order_relaxed);
   } catch (...) {
-    // Logging must never take the worker down.
+    // Logging must never take the worker or the PLC server down.
+    dropped_events_.fetch_add(1, std::memory_order_relaxed);
   }
 }
 

@@ -5,6 +5,8 @@
 #include <cstdio>
 #include <cstring>
 #include <fcntl.h>
+#include <fstream>
+#include <string>
 #include <sys/stat.h>
 #include <unistd.h>
 #include <vector>
@@ -65,6 +67,29 @@ StoreResult JobStore::open() noexcept {
   } catch (const std::exception& e) {
     return {std::string("state directory: ") + e.what()};
   }
+}
+
+CaptureRetryTotals read_capture_retries(const fs::path& job_directory) noexcept {
+  CaptureRetryTotals t;
+  try {
+    std::ifstream in(job_directory / "events.jsonl");
+    for (std::string line; std::getline(in, line);) {
+      const nlohmann::json e = nlohmann::json::parse(line, nullptr, false);
+      if (!e.is_object() || e.value("operation", "") != "CAPTURE") continue;
+      ++t.captures;
+      t.retriggers += e.value("retriggers", std::uint64_t{0});
+      t.stream_rebuilds += e.value("stream_rebuilds", std::uint64_t{0});
+    }
+  } catch (...) {
+    // A line that is not what the daemon writes (a type clash) ends the count there.
+  }
+  return t;
+}
+
+fs::path newest_job_directory(const fs::path& state_directory) {
+  const JobStore store(state_directory, 1);
+  const std::uint32_t next = store.next_serial();
+  return next > 1 ? store.job_directory(next - 1) : fs::path();
 }
 
 std::uint32_t JobStore::next_serial() const noexcept {

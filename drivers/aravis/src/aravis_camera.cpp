@@ -137,6 +137,7 @@ struct AravisCamera::Impl {
 
   AravisCameraOptions options;
   PixelFormatSpec format{ARV_PIXEL_FORMAT_MONO_8, 1};
+  std::atomic<std::uint64_t> supervisor_turns{0};  // the supervisor loop's turns (watchdog)
 
   mutable std::mutex status_mutex;
   CameraStatus stat;  // guarded by status_mutex
@@ -207,6 +208,11 @@ bool AravisCamera::Impl::build_stream(Connection& c, std::string& error) {
       error = c.description + ": cannot create the stream: " + take_error(gerr);
       return false;
     }
+    // The UDP receiver's (used without the packet socket) buffer: a whole frame (the kernel
+    // doubles it for its overhead, up to net.core.rmem_max). aravis' default leaves the
+    // kernel's 208 kB, which loses most of a multi-megabyte burst.
+    if (ARV_IS_GV_STREAM(c.stream))
+      g_object_set(c.stream, "socket-buffer", ARV_GV_STREAM_SOCKET_BUFFER_AUTO, "socket-buffer-size", 0, nullptr);
     for (int i = 0; i < options.stream_buffers; ++i)
       arv_stream_push_buffer(c.stream, arv_buffer_new_allocate(c.payload));
 
@@ -477,6 +483,7 @@ void AravisCamera::Impl::supervise() {
       // how late a loss while idle is noticed.
       auto needed = [&] { return !watched_lost || watched_lost->load() != kNotLost; };
       sup_cv.wait_for(lock, std::chrono::milliseconds(100), [&] { return sup_stop || needed(); });
+      supervisor_turns.fetch_add(1, std::memory_order_relaxed);
       if (sup_stop) return;
       if (!needed()) continue;
     }
@@ -510,6 +517,7 @@ void AravisCamera::Impl::supervise() {
       }
       std::string error;
       auto fresh = connect(error);
+      supervisor_turns.fetch_add(1, std::memory_order_relaxed);
       if (fresh) {
         const std::string desc = fresh->description;
         watched_lost = fresh->lost;
@@ -885,7 +893,9 @@ CaptureResult AravisCamera::capture(std::chrono::milliseconds timeout) noexcept 
 CameraStatus AravisCamera::status() const noexcept {
   try {
     std::lock_guard lock(impl_->status_mutex);
-    return impl_->stat;
+    CameraStatus s = impl_->stat;
+    s.loop_turns = impl_->supervisor_turns.load(std::memory_order_relaxed);
+    return s;
   } catch (...) {
     CameraStatus s;
     s.last_error = "status: out of memory";

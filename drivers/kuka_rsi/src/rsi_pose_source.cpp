@@ -70,7 +70,7 @@ using Counter = std::atomic<std::uint64_t>;
 
 // Written by the receive thread only (relaxed increments); read by anyone.
 struct AtomicStatistics {
-  Counter packets{0}, accepted{0}, malformed{0}, oversized{0}, drained{0}, duplicates{0}, reordered{0},
+  Counter packets{0}, accepted{0}, malformed{0}, oversized{0}, drained{0}, foreign{0}, duplicates{0}, reordered{0},
       ipoc_gaps{0}, missed_cycles{0}, resyncs{0}, answers{0}, late_answers{0}, unanswered{0}, send_errors{0},
       last_ipoc{0};
   std::atomic<std::int64_t> last_delay{-1};
@@ -95,6 +95,8 @@ struct RsiPoseSource::Impl {
   PoseStore& store;
   Transform tool_from_flange;
   in_addr bind_address{};
+  in_addr controller{};             // accepted sender (receive thread after start)
+  bool controller_known = false;    // configured, or latched from the first sender
   std::int64_t cycle_ns;
 
   int fd = -1;                       // control thread and the receive thread (while it runs)
@@ -104,6 +106,7 @@ struct RsiPoseSource::Impl {
   std::atomic<bool> stop_requested{false};
   std::atomic<bool> running{false};
   std::atomic<bool> realtime_granted{false};
+  std::atomic<std::uint64_t> loop_turns{0};  // the receive loop's turns (watchdog)
   std::atomic<HostTimeNs> last_valid_ns{0};
   std::atomic<const char*> runtime_error{nullptr};  // string literals only: no allocation
   AtomicStatistics stats;
@@ -149,8 +152,14 @@ RsiPoseSource::RsiPoseSource(const RsiOptions& options, PoseStore& store) {
   if (options.receive_buffer_bytes < 256 || options.receive_buffer_bytes > 65536) {
     fail("receive_buffer_bytes must be in 256..65536, got " + std::to_string(options.receive_buffer_bytes));
   }
+  in_addr controller{};
+  if (!options.controller_address.empty() && inet_pton(AF_INET, options.controller_address.c_str(), &controller) != 1) {
+    fail("controller_address '" + options.controller_address + "' is not an IPv4 address");
+  }
   impl_ = std::make_unique<Impl>(options, store);
   impl_->bind_address = address;
+  impl_->controller = controller;
+  impl_->controller_known = !options.controller_address.empty();
 }
 
 RsiPoseSource::~RsiPoseSource() {
@@ -270,6 +279,7 @@ void RsiPoseSource::Impl::run(std::promise<void>& started) noexcept {
   while (!stop_requested.load(std::memory_order_relaxed)) {
     pollfd p{fd, POLLIN, 0};
     const int ready = ::poll(&p, 1, 20);  // the timeout bounds stop()
+    loop_turns.fetch_add(1, std::memory_order_relaxed);
     if (ready <= 0) continue;
     // Drain: only the newest datagram matters; older ones queued behind a stall are counted.
     bool got = false;
@@ -295,6 +305,14 @@ void RsiPoseSource::Impl::run(std::promise<void>& started) noexcept {
         break;
       }
       const HostTimeNs mono = monotonic_ns();
+      // Only the controller's datagrams reach the parser: a pose from anyone else is an injection.
+      if (!controller_known) {
+        controller = sender.sin_addr;
+        controller_known = true;
+      } else if (sender.sin_addr.s_addr != controller.s_addr) {
+        bump(stats.foreign);
+        continue;
+      }
       bump(stats.packets);
       if (got) {
         ++drained_now;
@@ -412,6 +430,7 @@ RsiStatistics RsiPoseSource::statistics() const noexcept {
   s.malformed = r(a.malformed);
   s.oversized = r(a.oversized);
   s.drained = r(a.drained);
+  s.foreign = r(a.foreign);
   s.duplicates = r(a.duplicates);
   s.reordered = r(a.reordered);
   s.ipoc_gaps = r(a.ipoc_gaps);
@@ -448,6 +467,7 @@ PoseLinkStatus RsiPoseSource::status() const noexcept {
   s.late_answers = st.late_answers + st.unanswered;
   s.sequence_gaps = st.ipoc_gaps + st.reordered + st.duplicates;
   s.realtime = m.running.load() && m.realtime_granted.load();
+  s.loop_turns = m.loop_turns.load(std::memory_order_relaxed);
   const HostTimeNs last = m.last_valid_ns.load();
   if (!m.is_open.load()) {
     s.state = LinkState::closed;

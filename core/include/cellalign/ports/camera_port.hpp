@@ -63,6 +63,9 @@ struct CameraStatus {
   std::uint64_t stream_rebuilds = 0;  // receive streams replaced in a capture because they took packets
                                       // without yielding a frame (the frame is then triggered again)
   std::uint64_t reconnects = 0;
+  // Changes every time the link's own thread turns its loop (at least every 100 ms while it
+  // runs): the watchdog's proof that the thread is not hung. 0 while no thread runs.
+  std::uint64_t loop_turns = 0;
   std::string last_error;
 };
 

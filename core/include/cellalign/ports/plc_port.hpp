@@ -43,6 +43,9 @@ struct PlcServerStatus {
   std::uint64_t refused_connections = 0;  // over the cap or not on the allowlist
   std::uint64_t idle_closed = 0;
   HostTimeNs last_heartbeat_change_ns = 0;  // when the PLC last changed plc_heartbeat
+  // Changes every time the link's own thread turns its loop (at least every 100 ms while it
+  // runs): the watchdog's proof that the thread is not hung. 0 while no thread runs.
+  std::uint64_t loop_turns = 0;
   std::string last_error;
 };
 

@@ -121,6 +121,9 @@ struct PoseLinkStatus {
   std::uint64_t reconnects = 0;
   std::string last_error;
   bool realtime = false;  // the receive thread runs SCHED_FIFO with locked memory
+  // Changes every time the link's own thread turns its loop (at least every 100 ms while it
+  // runs): the watchdog's proof that the thread is not hung. 0 while no thread runs.
+  std::uint64_t loop_turns = 0;
 };
 
 class PoseSourcePort {

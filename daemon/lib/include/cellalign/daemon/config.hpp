@@ -71,6 +71,12 @@ struct StorageConfig {
   double pose_log_after_ms = 200;
 };
 
+// Bounds of one worker operation: past them the watchdog stops its pings (systemd restarts).
+struct WatchdogConfig {
+  double capture_bound_ms = 30000;  // CAPTURE, NEW_JOB, ABORT_JOB
+  double solve_bound_ms = 300000;   // SOLVE (solve, hole correction, re-solve)
+};
+
 struct DaemonConfig {
   std::filesystem::path file;       // where it was read from
   std::string digest;               // FNV-1a 64 of the file's bytes, hex (reports, logs)
@@ -85,6 +91,7 @@ struct DaemonConfig {
   Tolerances tolerances;
   StorageConfig storage;
   double still_wait_ms = 1500;      // CAPTURE waits this long for the robot to settle
+  WatchdogConfig watchdog;
   std::string log_level = "info";
 };
 

@@ -12,6 +12,8 @@
 #pragma once
 
 #include <atomic>
+#include <chrono>
+#include <memory>
 #include <condition_variable>
 #include <cstdint>
 #include <deque>
@@ -22,6 +24,7 @@
 
 #include "cellalign/daemon/config.hpp"
 #include "cellalign/daemon/job_store.hpp"
+#include "cellalign/daemon/task_thread.hpp"
 #include "cellalign/job.hpp"
 #include "cellalign/ports/camera_port.hpp"
 #include "cellalign/ports/plc_port.hpp"
@@ -83,11 +86,23 @@ class CellController {
   std::string status_line() const;
   // Changes every time the worker loop turns (idle or not): the watchdog's proof of life.
   std::uint64_t worker_ticks() const noexcept { return worker_ticks_.load(std::memory_order_relaxed); }
+  // When the operation the worker runs now began (clock_.now()); 0 while it runs none. A
+  // worker inside one operation for longer than its bound is hung (the watchdog stops).
+  HostTimeNs operation_started_ns() const noexcept { return operation_started_ns_.load(std::memory_order_relaxed); }
+  // Fault hook for the watchdog test: every operation first sleeps this long (the environment
+  // variable CELLALIGN_FAULT_HANG_WORKER_MS, read by cellalignd at start; 0 = none).
+  void set_fault_hang_ms(int ms) noexcept { fault_hang_ms_ = ms; }
   // PLC heartbeat supervision (plc.heartbeat_timeout_ms): false while the PLC's heartbeat is
   // stale; the state then reads FAULT when idle, as for a hardware link.
   void set_plc_heartbeat_ok(bool ok) noexcept { plc_heartbeat_ok_.store(ok, std::memory_order_relaxed); }
   // Called (on the thread that changed it) whenever the state block changed.
   void set_on_change(std::function<void()> on_change);
+
+  // Waits until the log and report threads have written everything queued (tests, replay, a
+  // clean stop); true when they have within the timeout.
+  bool wait_background_idle(std::chrono::milliseconds timeout) const noexcept;
+  // Log lines and events lost because they could not be queued (out of memory).
+  std::uint64_t dropped_events() const noexcept { return dropped_events_.load(std::memory_order_relaxed); }
 
   JobMachine machine_snapshot() const;
   std::optional<CommandRecord> last_record() const;
@@ -108,7 +123,18 @@ class CellController {
   std::string write_job_config(std::uint32_t serial);
   std::uint16_t link_flags(bool& links_ok) const noexcept;
   void changed() noexcept;
-  void log_event(const Pending& p, ResultCode code, const std::string& detail, std::uint32_t serial) noexcept;
+  // One capture's hidden retries and where its time went (worker only), for its event.
+  struct CaptureRetries {
+    std::uint64_t retriggers = 0;
+    std::uint64_t stream_rebuilds = 0;
+    // Stages in ms: the wait for stillness, trigger to frame, the wait for the pose after the
+    // frame, detection, writing the frame, the wait for the pose log's samples after the frame,
+    // writing pose log, session and machine. -1: the stage did not run.
+    double stillness_wait_ms = -1, trigger_to_frame_ms = -1, pose_wait_ms = -1, detection_ms = -1, frame_write_ms = -1,
+           pose_log_wait_ms = -1, persist_ms = -1;
+  };
+  void log_event(const Pending& p, ResultCode code, const std::string& detail, std::uint32_t serial,
+                 const CaptureRetries* retries = nullptr) noexcept;
 
   const DaemonConfig& config_;
   ControllerPorts ports_;
@@ -127,6 +153,13 @@ class CellController {
   bool commands_since_restore_ = false;  // capture attempts (frames named after them)
   std::atomic<std::uint64_t> worker_ticks_{0};
   std::atomic<bool> plc_heartbeat_ok_{true};
+  std::atomic<std::uint64_t> dropped_events_{0};
+  std::atomic<HostTimeNs> operation_started_ns_{0};
+  int fault_hang_ms_ = 0;
+  CaptureRetries capture_retries_;  // of the capture the worker runs (worker only)
+  // Last members: destroyed first, so their queued tasks still find the store.
+  std::unique_ptr<TaskThread> log_thread_;     // log lines and events.jsonl, in order
+  std::unique_ptr<TaskThread> report_thread_;  // report.html after each SOLVE, nice +10
 };
 
 // The job's session document: the cell template plus one observation per accepted capture.

@@ -68,4 +68,17 @@ class JobStore {
   int keep_jobs_;
 };
 
+// What the camera link absorbed in one job's captures: the "retriggers" and "stream_rebuilds"
+// the daemon records in each CAPTURE event of events.jsonl. Unreadable lines are skipped.
+struct CaptureRetryTotals {
+  std::uint64_t captures = 0;
+  std::uint64_t retriggers = 0;
+  std::uint64_t stream_rebuilds = 0;
+};
+CaptureRetryTotals read_capture_retries(const std::filesystem::path& job_directory) noexcept;
+
+// The directory of the newest job under a state directory (the largest serial); empty when
+// there is none. Throws std::bad_alloc only.
+std::filesystem::path newest_job_directory(const std::filesystem::path& state_directory);
+
 }  // namespace cellalign::daemon

@@ -32,6 +32,11 @@ enum class RsiMode : std::uint8_t {
 
 struct RsiOptions {
   std::string bind_address = "0.0.0.0";  // IPv4 address to bind
+  // The robot controller's IPv4 address: the only sender whose datagrams are taken (others are
+  // dropped and counted in `foreign`), so nobody else on the network can inject poses. Empty:
+  // the first sender after open() is taken as the controller for the socket's life (the
+  // daemon warns at start that it is not configured).
+  std::string controller_address;
   std::uint16_t port = 49152;            // 0: ephemeral (tests; bound_port() tells)
   RsiMode mode = RsiMode::answer;
   std::string sen_type = "ImFree";       // the Sen Type the controller's RSI config expects
@@ -100,6 +105,7 @@ struct RsiStatistics {
   std::uint64_t malformed = 0;       // parse failures (not_xml, wrong_root, missing fields, ...)
   std::uint64_t oversized = 0;       // larger than the receive buffer (also counted malformed)
   std::uint64_t drained = 0;         // older datagrams skipped because a newer one was queued
+  std::uint64_t foreign = 0;         // datagrams from a sender other than the controller, dropped unread
   std::uint64_t duplicates = 0;      // same IPOC as the last accepted
   std::uint64_t reordered = 0;       // older IPOC than the last accepted
   std::uint64_t ipoc_gaps = 0;       // IPOC jumped by more than one cycle
