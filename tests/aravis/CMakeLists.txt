@@ -37,7 +37,7 @@ gtest_discover_tests(test_fake_camera_trigger DISCOVERY_TIMEOUT 60
 
 # Link bench: frames per second and trigger-to-frame latency, 2048 x 1712 Mono8 over loopback.
 add_executable(bench_camera_link ${CMAKE_CURRENT_SOURCE_DIR}/bench_camera_link.cpp)
-target_link_libraries(bench_camera_link PRIVATE cellalign_aravis opencv_core opencv_imgcodecs cellalign_warnings)
+target_link_libraries(bench_camera_link PRIVATE cellalign_aravis opencv_core opencv_imgproc opencv_imgcodecs cellalign_warnings)
 target_compile_definitions(bench_camera_link PRIVATE
   CELLALIGN_FAKE_CAMERA="$<TARGET_FILE:cellalign-fake-camera>")
 add_dependencies(bench_camera_link cellalign-fake-camera)

@@ -1,7 +1,13 @@
 // bench_camera_link: cellalign-fake-camera -> AravisCamera over loopback, 2048 x 1712 Mono8.
 //
-//   bench_camera_link [captures=200] [packet_size=0 (auto)]
+//   bench_camera_link [captures=200] [packet_size=0 (auto)] [load_threads=0]
 //
+// load_threads: that many threads keep the cores busy with full-frame image work meanwhile
+// (Gaussian blur and Canny edges of a 2048 x 1712 frame, as detection does), so the receive
+// thread must wait for a core now and then. Run it unprivileged to measure the UDP receiver:
+//   setpriv --reuid=65534 --regid=65534 --clear-groups --inh-caps=-all --bounding-set=-all
+//     build/tests/aravis/bench_camera_link 300 8192 1
+// The receiver in use (packet socket or UDP) is printed from the host check.
 // Spawns the fake camera (sequential order, 4 distinct frames), opens the driver on 127.0.0.1
 // and captures back to back: each capture is software trigger -> complete frame in hand, so the
 // frame rate is 1 / (trigger-to-frame latency + copy). Prints frames per second, the
@@ -15,8 +21,14 @@
 #include <string>
 #include <vector>
 
+#include <atomic>
+#include <thread>
+
+#include <opencv2/imgproc.hpp>
+
 #include "camera_harness.hpp"
 #include "cellalign/aravis/aravis_camera.hpp"
+#include "cellalign/aravis/host_check.hpp"
 
 using namespace std::chrono;
 namespace t = cellalign::test;
@@ -24,6 +36,7 @@ namespace t = cellalign::test;
 int main(int argc, char** argv) {
   const int captures = argc > 1 ? std::max(10, std::atoi(argv[1])) : 200;
   const int packet_size = argc > 2 ? std::atoi(argv[2]) : 0;
+  const int load_threads = argc > 3 ? std::clamp(std::atoi(argv[3]), 0, 16) : 0;
   constexpr int kWidth = 2048;
   constexpr int kHeight = 1712;
   constexpr int kFrames = 4;
@@ -55,6 +68,23 @@ int main(int argc, char** argv) {
 
   // Warm-up: the first trigger waits for the fake's first poll of the trigger register.
   for (int i = 0; i < 4; ++i) cam.capture(milliseconds(2000));
+  const cellalign::CameraHostReport host = cellalign::check_camera_host(o);
+
+  // The load: full-frame image work on every thread asked for, until the captures are done.
+  std::atomic<bool> stop_load{false};
+  std::atomic<long> load_rounds{0};
+  std::vector<std::thread> load;
+  for (int i = 0; i < load_threads; ++i)
+    load.emplace_back([&, i] {
+      const cv::Mat& src = frames[static_cast<std::size_t>(i % kFrames)];
+      cv::Mat blurred, edges;
+      while (!stop_load.load(std::memory_order_relaxed)) {
+        cv::GaussianBlur(src, blurred, cv::Size(0, 0), 1.5);
+        cv::Canny(blurred, edges, 30, 90);
+        load_rounds.fetch_add(1, std::memory_order_relaxed);
+      }
+    });
+  const cellalign::CameraStatus before = cam.status();
 
   std::vector<double> latency_ms;
   int ok = 0, incomplete = 0, timeouts = 0, other = 0, mismatched = 0;
@@ -81,6 +111,8 @@ int main(int argc, char** argv) {
     expected_file = (expected_file + 1) % kFrames;  // every trigger advances the fake's file
   }
   const double seconds_total = duration<double>(steady_clock::now() - t0).count();
+  stop_load = true;
+  for (std::thread& th : load) th.join();
   std::sort(latency_ms.begin(), latency_ms.end());
   auto pct = [&](double p) {
     if (latency_ms.empty()) return 0.0;
@@ -104,10 +136,17 @@ int main(int argc, char** argv) {
   std::printf("%-34s %12d %10s\n", "timeout", timeouts, "0");
   std::printf("%-34s %12d %10s\n", "other failures", other, "0");
   std::printf("%-34s %12d %10s\n", "pixel mismatches", mismatched, "0");
+  std::printf("%-34s %12llu %10s\n", "re-triggers (hidden retries)", static_cast<unsigned long long>(st.retriggers - before.retriggers), "0");
+  std::printf("%-34s %12llu %10s\n", "stream rebuilds (hidden retries)",
+              static_cast<unsigned long long>(st.stream_rebuilds - before.stream_rebuilds), "0");
+  std::printf("%-34s %12d %10s\n", "load threads (full-frame blur + Canny)", load_threads, "");
+  std::printf("%-34s %12.1f %10s\n", "load rounds per second", static_cast<double>(load_rounds.load()) / seconds_total, "");
   std::printf("%-34s %12s\n", "link state at end", cellalign::to_string(st.state));
+  std::printf("%s\n", host.line().c_str());
   std::printf("camera: %s\n", st.description.c_str());
   cam.close();
-  const bool pass = fps >= 10.0 && incomplete == 0 && timeouts == 0 && other == 0 && mismatched == 0;
+  const bool pass = fps >= 10.0 && incomplete == 0 && timeouts == 0 && other == 0 && mismatched == 0 &&
+                    st.retriggers == before.retriggers && st.stream_rebuilds == before.stream_rebuilds;
   std::printf("%s\n", pass ? "PASS" : "FAIL");
   return pass ? 0 : 1;
 }

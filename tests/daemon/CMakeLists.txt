@@ -73,14 +73,14 @@ if(TARGET cellalignd AND TARGET cellalign-fake-camera AND TARGET cellalign-robot
   add_dependencies(bench_plc_job ${E2E_TOOLS})
 
   # The soak: job loop, 16 state-block clients at 50 Hz, RSI at 250 Hz, resources watched
-  # (tests/daemon/soak_cell.cpp says what is measured and bounded). Three minutes here, alone
-  # on the machine (RUN_SERIAL: the RSI bound is a timing bound, 2 % here for the shared CI
-  # machine, see soak_cell.cpp); a longer run is `build/tests/daemon/soak_cell --seconds 3600`
-  # (bound 0.1 %).
+  # (tests/daemon/soak_cell.cpp says what is measured and bounded). Three minutes, at the
+  # contract's bounds (RSI unanswered <= 0.1 %, heartbeat gap <= 200 ms). Label soak: .ci/test
+  # runs it alone after the rest (`ctest -L soak`) and prints its table; a longer run is
+  # `build/tests/daemon/soak_cell --seconds 3600`.
   add_executable(soak_cell ${CMAKE_CURRENT_SOURCE_DIR}/soak_cell.cpp)
   target_link_libraries(soak_cell PRIVATE cellalign_e2e_harness cellalign_warnings)
   add_dependencies(soak_cell ${E2E_TOOLS})
-  add_test(NAME soak_cell_3min COMMAND soak_cell --seconds 180 --max-rsi-unanswered-pct 2)
+  add_test(NAME soak_cell_3min COMMAND soak_cell --seconds 180 --max-rsi-unanswered-pct 0.1 --max-heartbeat-gap-ms 200)
   set_tests_properties(soak_cell_3min PROPERTIES TIMEOUT 900 LABELS "soak;e2e" RUN_SERIAL TRUE
     RESOURCE_LOCK gige_loopback_3956)
 endif()

@@ -330,12 +330,7 @@ OwnCell::OwnCell(const std::string& test_name, OwnCellOptions options)
   config.merge_patch(options.config_patch);
   files::write_file_atomic(dir_ / "config.json", config.dump(2) + "\n");
 
-  camera_.start({tool("cellalign-fake-camera"), "--frames", frames_.frames_dir.string(), "--interface", options.camera_address,
-                 "--order", "request", "--width", "2048", "--height", "1712"},
-                (dir_ / "fake-camera.log").string());
-  if (!camera_.wait_for_line("ready", 20s))
-    throw std::runtime_error("the fake camera did not start on " + options.camera_address + " (see " +
-                             (dir_ / "fake-camera.log").string() + ")");
+  start_camera(options.camera_args);
   const KukaPose first = kuka_from_transform(frames_.cell.session.observations.front().base_from_flange);
   char start[200];
   std::snprintf(start, sizeof start, "%.6f,%.6f,%.6f,%.6f,%.6f,%.6f", first.x, first.y, first.z, first.a, first.b, first.c);
@@ -438,6 +433,32 @@ void OwnCell::move_robot(std::size_t observation, int move_ms, bool wait) {
 void OwnCell::position(std::size_t observation, int move_ms) {
   move_robot(observation, move_ms, true);
   select_frame(observation);
+}
+
+void OwnCell::start_camera(const std::vector<std::string>& args) {
+  std::vector<std::string> argv{tool("cellalign-fake-camera"), "--frames", frames_.frames_dir.string(), "--interface", address_,
+                                "--order", "request", "--width", "2048", "--height", "1712"};
+  argv.insert(argv.end(), args.begin(), args.end());
+  camera_.start(argv, (dir_ / "fake-camera.log").string());
+  if (!camera_.wait_for_line("ready", 20s))
+    throw std::runtime_error("the fake camera did not start on " + address_ + " (see " + (dir_ / "fake-camera.log").string() + ")");
+}
+
+void OwnCell::kill_camera() {
+  const pid_t pid = camera_.pid();
+  if (pid <= 0) throw std::runtime_error("no fake camera to kill");
+  ::kill(pid, SIGKILL);
+  const auto deadline = Clock::now() + 5s;
+  while (camera_.running()) {
+    if (Clock::now() > deadline) throw std::runtime_error("the fake camera survived SIGKILL for 5 s");
+    std::this_thread::sleep_for(5ms);
+  }
+  camera_.terminate();  // reaped already: closes its pipes
+}
+
+void OwnCell::camera_fault(const std::string& fault) {
+  if (!camera_.write_line("fault " + fault) || !camera_.wait_for_line("fault " + fault, 5s))
+    throw std::runtime_error("the fake camera did not take the fault '" + fault + "'");
 }
 
 void OwnCell::select_frame(std::size_t frame) {

@@ -150,6 +150,8 @@ struct OwnCellOptions {
   // The robot simulator at SCHED_FIFO (as a controller is hard real-time; its own lateness on a
   // loaded machine would otherwise count as missed answers). Needs the permission.
   bool robot_realtime = false;
+  // More arguments of the fake camera (e.g. {"--drop-ratio", "1"}: a camera that never sends).
+  std::vector<std::string> camera_args = {};
 };
 
 class OwnCell {
@@ -170,6 +172,12 @@ class OwnCell {
   void move_robot(std::size_t observation, int move_ms, bool wait);
   void select_frame(std::size_t frame);
   void robot_command(const std::string& line);  // jitter / silent
+  // The fake camera: killed (SIGKILL, reaped), started again (same address and frames, `args`
+  // instead of OwnCellOptions::camera_args), or told a fault (`fault width 1024`: it answers
+  // with the line). Each throws when the camera does not do it.
+  void kill_camera();
+  void start_camera(const std::vector<std::string>& args = {});
+  void camera_fault(const std::string& fault);
 
   void kill_daemon();     // SIGKILL, reaped
   void start_daemon();    // on the same config and state directory; waits until up
@@ -185,6 +193,7 @@ class OwnCell {
  private:
   void wait_daemon_up(std::chrono::milliseconds timeout);
   const CellFrames& frames_;
+  std::vector<std::string> camera_args_;
   std::string address_;
   std::unique_ptr<AddressLock> lock_;
   std::filesystem::path dir_;

@@ -14,12 +14,11 @@
 // Bounds (exit 1 when one fails):
 //   every job solves (result code 0) and its frame is within 1 mm of the truth at every point;
 //   no Modbus request fails; heartbeat never unchanged for more than --max-heartbeat-gap-ms
-//   (default 1000: the contract's 200 ms plus room for a loaded 2-core CI machine);
+//   (default 200: the contract's);
 //   RSI cycles the controller saw unanswered in time: at most --max-rsi-unanswered-pct (0.1) % of
 //   those sent (the simulator runs SCHED_FIFO, as a controller is hard real-time; the daemon's
-//   RSI thread too). ctest allows 2 %: on the shared KVM guest of CI the host preempts the vCPUs
-//   now and then (0.004 % to 0.55 % measured in 3-minute runs here, bench_rsi_latency shows the
-//   same stalls), which is the machine, not the daemon;
+//   RSI thread too); ctest uses these bounds, run alone (label soak);
+//   no hidden retry of the camera link (re-trigger, stream rebuild) in any capture;
 //   resident memory at the end at most --max-rss-growth-mib (default 16) above the warm-up value;
 //   open descriptors and threads at the end equal to their warm-up counts.
 //
@@ -123,7 +122,7 @@ struct Args {
   double poll_hz = 50;
   std::string camera_address = "127.0.0.42";
   double max_rss_growth_mib = 16;
-  double max_heartbeat_gap_ms = 1000;
+  double max_heartbeat_gap_ms = 200;
   double max_rsi_unanswered_pct = 0.1;
 };
 

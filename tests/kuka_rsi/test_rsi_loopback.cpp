@@ -109,10 +109,14 @@ TEST(RsiLoopback, SendOnlyPosesArriveConvertedWithToolAndBase) {
 
 TEST(RsiLoopback, AnswerModeEchoesIpocBeforeTheNextCycle) {
   PoseStore store;
-  RsiPoseSource rsi(options(RsiMode::answer), store);
+  // As in the cell: the receive thread real-time (the shipped config's realtime: true) and the
+  // controller hard real-time (the simulator at SCHED_FIFO), where this machine permits it.
+  RsiOptions o = options(RsiMode::answer);
+  o.realtime = true;
+  RsiPoseSource rsi(o, store);
   ASSERT_TRUE(rsi.open());
   ASSERT_TRUE(rsi.start());
-  SimProcess sim({"--target", target_of(rsi), "--expect-answers", "--ipoc-start", "4208275520"});
+  SimProcess sim({"--target", target_of(rsi), "--expect-answers", "--ipoc-start", "4208275520", "--realtime"});
   ASSERT_TRUE(sim.wait_for("ready", 5000));
   ASSERT_TRUE(eventually([&] { return rsi.statistics().answers >= 250; }, 10000));  // ~1 s
   sim.send("stats");
@@ -120,11 +124,13 @@ TEST(RsiLoopback, AnswerModeEchoesIpocBeforeTheNextCycle) {
   ASSERT_TRUE(line);
   const auto j = nlohmann::json::parse(*line);
   const auto sent = j.at("sent").get<double>();
-  // Every cycle is either answered in time or a timeout (the last may be in flight); how many
-  // are late on a loaded machine is for the bench, not this test.
+  // Every cycle is either answered in time or a timeout (the last may be in flight), and at
+  // least 95 % in time (the controller stops RSI after its Timeout count of late cycles).
   const auto on_time = j.at("answers_on_time").get<double>();
   const auto timeouts = j.at("timeouts").get<double>();
-  EXPECT_GT(on_time, 0.0);
+  std::printf("RSI answer mode: %.0f of %.0f cycles answered in time (%.2f %%), receive thread %s\n", on_time, sent,
+              100.0 * on_time / sent, rsi.status().realtime ? "SCHED_FIFO" : "not real-time");
+  EXPECT_GE(on_time, 0.95 * sent);
   EXPECT_NEAR(on_time + timeouts, sent, 1.0);
   EXPECT_EQ(j.at("ipoc_mismatches").get<int>(), 0);
   EXPECT_EQ(j.at("malformed_answers").get<int>(), 0);
