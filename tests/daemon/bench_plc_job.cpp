@@ -72,7 +72,8 @@ std::map<std::string, std::vector<double>> capture_stages(const std::filesystem:
   for (std::string line; std::getline(in, line);) {
     const nlohmann::json e = nlohmann::json::parse(line, nullptr, false);
     if (!e.is_object() || e.value("operation", "") != "CAPTURE" || e.value("result_code", -1) != 0) continue;
-    for (const auto& [stage, ms] : e.value("timing_ms", nlohmann::json::object()).items()) out[stage].push_back(ms.get<double>());
+    const nlohmann::json timing = e.value("timing_ms", nlohmann::json::object());
+    for (const auto& [stage, ms] : timing.items()) out[stage].push_back(ms.get<double>());
   }
   return out;
 }
@@ -120,12 +121,12 @@ int main(int argc, char** argv) {
       solve_ms.push_back(ms);
     }
     const std::filesystem::path solved = cellalign::daemon::newest_job_directory(cell.state_directory());
+    // NEW_JOB right after the last SOLVE, as an outside PLC sends it.
     const double new_job_ms = timed(plc, PlcCommandCode::new_job, 0, code);
     if (code != 0) std::fprintf(stderr, "NEW_JOB after SOLVE: %s\n", to_string(static_cast<ResultCode>(code)));
-    const StateBlock s = plc.state();
     std::printf("bench_plc_job: cellalignd over loopback, fake GigE camera %s (2048 x 1712 Mono8), robot simulator over RSI,\n"
-                "state directory %s; %d captures (%d refused), %d solves of %u observations; PLC polls every 1 ms\n\n",
-                address.c_str(), cell.state_directory().c_str(), captures, refused, solves, s.images());
+                "state directory %s; %d captures (%d refused), %d solves of them; PLC polls every 1 ms\n\n",
+                address.c_str(), cell.state_directory().c_str(), captures, refused, solves);
     std::printf("| %-34s | %5s | %8s | %8s | %8s | %8s |\n", "request -> acknowledgement", "n", "median", "p95", "min", "max");
     std::printf("|%s|%s|%s|%s|%s|%s|\n", std::string(36, '-').c_str(), std::string(7, '-').c_str(),
                 std::string(10, '-').c_str(), std::string(10, '-').c_str(), std::string(10, '-').c_str(),

@@ -293,6 +293,17 @@ StateBlock PlcClient::wait_state(PlcStateValue state, std::chrono::milliseconds 
   }
 }
 
+StateBlock PlcClient::wait_flags(const std::function<bool(std::uint16_t)>& pred, std::chrono::milliseconds timeout) {
+  const auto deadline = Clock::now() + timeout;
+  for (;;) {
+    const StateBlock s = state();
+    if (pred(s.link_flags())) return s;
+    if (Clock::now() > deadline)
+      throw std::runtime_error("link_flags never reached the expected value (now " + std::to_string(s.link_flags()) + ")");
+    std::this_thread::sleep_for(10ms);
+  }
+}
+
 // ---- OwnCell -----------------------------------------------------------------------------------
 
 namespace {
@@ -392,16 +403,23 @@ void OwnCell::start_daemon() {
 
 bool OwnCell::daemon_running() { return daemon_.running(); }
 
-void OwnCell::kill_daemon() {
-  const pid_t pid = daemon_.pid();
-  if (pid <= 0) throw std::runtime_error("no daemon to kill");
+namespace {
+
+// SIGKILL, then waits (5 s at most) until the child is reaped. Throws.
+void kill_and_reap(cli::ChildProcess& child, const std::string& what) {
+  const pid_t pid = child.pid();
+  if (pid <= 0) throw std::runtime_error("no " + what + " to kill");
   ::kill(pid, SIGKILL);
   const auto deadline = Clock::now() + 5s;
-  while (daemon_.running()) {
-    if (Clock::now() > deadline) throw std::runtime_error("cellalignd survived SIGKILL for 5 s");
+  while (child.running()) {
+    if (Clock::now() > deadline) throw std::runtime_error(what + " survived SIGKILL for 5 s");
     std::this_thread::sleep_for(5ms);
   }
 }
+
+}  // namespace
+
+void OwnCell::kill_daemon() { kill_and_reap(daemon_, "cellalignd"); }
 
 void OwnCell::wait_daemon_up(std::chrono::milliseconds timeout) {
   const auto deadline = Clock::now() + timeout;
@@ -445,14 +463,7 @@ void OwnCell::start_camera(const std::vector<std::string>& args) {
 }
 
 void OwnCell::kill_camera() {
-  const pid_t pid = camera_.pid();
-  if (pid <= 0) throw std::runtime_error("no fake camera to kill");
-  ::kill(pid, SIGKILL);
-  const auto deadline = Clock::now() + 5s;
-  while (camera_.running()) {
-    if (Clock::now() > deadline) throw std::runtime_error("the fake camera survived SIGKILL for 5 s");
-    std::this_thread::sleep_for(5ms);
-  }
+  kill_and_reap(camera_, "the fake camera");
   camera_.terminate();  // reaped already: closes its pipes
 }
 

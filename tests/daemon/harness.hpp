@@ -17,6 +17,7 @@
 #include <chrono>
 #include <cstdint>
 #include <filesystem>
+#include <functional>
 #include <memory>
 #include <optional>
 #include <string>
@@ -132,6 +133,8 @@ class PlcClient {
                  std::chrono::milliseconds timeout = 30s);
   // Waits until the state register equals `state`. Throws on timeout.
   StateBlock wait_state(PlcStateValue state, std::chrono::milliseconds timeout);
+  // Polls until the link_flags register satisfies `pred`. Throws on timeout.
+  StateBlock wait_flags(const std::function<bool(std::uint16_t)>& pred, std::chrono::milliseconds timeout);
 
   // The next request_id is this + 1 (a PLC keeps its counter across a daemon restart).
   std::uint16_t last_request_id() const { return request_id_; }

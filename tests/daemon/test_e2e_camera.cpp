@@ -22,15 +22,12 @@ namespace {
 std::uint16_t code(ResultCode c) { return static_cast<std::uint16_t>(c); }
 std::uint16_t state(PlcStateValue s) { return static_cast<std::uint16_t>(s); }
 
-StateBlock wait_flags(PlcClient& plc, const std::function<bool(std::uint16_t)>& pred, std::chrono::milliseconds timeout) {
-  const auto deadline = std::chrono::steady_clock::now() + timeout;
-  for (;;) {
-    const StateBlock s = plc.state();
-    if (pred(s.link_flags())) return s;
-    if (std::chrono::steady_clock::now() > deadline)
-      throw std::runtime_error("link_flags never reached the expected value (now " + std::to_string(s.link_flags()) + ")");
-    std::this_thread::sleep_for(20ms);
-  }
+// NEW_JOB, and the robot at the first observation with its frame selected; returns its point
+// (1-based, as the PLC names it).
+std::uint16_t start_job_at_first_observation(OwnCell& cell, PlcClient& plc, std::uint16_t job) {
+  if (plc.run(PlcCommandCode::new_job, 0, job).code() != 0) throw std::runtime_error("NEW_JOB refused");
+  cell.position(0);
+  return static_cast<std::uint16_t>(cell.frames().cell.session.observations[0].point + 1);
 }
 
 // The result codes of the job's CAPTURE events, in order.
@@ -54,9 +51,7 @@ std::vector<int> wait_capture_codes(const OwnCell& cell, std::size_t n) {
 TEST(E2eCamera, KilledDuringAJobIsCameraUnavailableThenRecovers) {
   OwnCell cell("camera-killed", {"127.0.0.30"});
   PlcClient plc(cell.plc_port());
-  ASSERT_EQ(plc.run(PlcCommandCode::new_job, 0, 30).code(), 0);
-  cell.position(0);
-  const std::uint16_t point = static_cast<std::uint16_t>(cell.frames().cell.session.observations[0].point + 1);
+  const std::uint16_t point = start_job_at_first_observation(cell, plc, 30);
   ASSERT_EQ(plc.run(PlcCommandCode::capture, point).code(), code(ResultCode::ok));
 
   cell.kill_camera();
@@ -65,12 +60,12 @@ TEST(E2eCamera, KilledDuringAJobIsCameraUnavailableThenRecovers) {
   EXPECT_EQ(s.state(), state(PlcStateValue::error));
   EXPECT_EQ(s.images(), 1);  // nothing of the job lost, nothing added
   // The link is seen down: the camera bit clears, and idle with a link down reads FAULT.
-  s = wait_flags(plc, [](std::uint16_t f) { return (f & kLinkCameraOk) == 0; }, 30s);
+  s = plc.wait_flags([](std::uint16_t f) { return (f & kLinkCameraOk) == 0; }, 30s);
   EXPECT_EQ(s.link_flags() & kLinkCameraOk, 0);
 
   cell.start_camera();
   cell.select_frame(0);
-  s = wait_flags(plc, [](std::uint16_t f) { return (f & kLinkCameraOk) != 0; }, 60s);
+  s = plc.wait_flags([](std::uint16_t f) { return (f & kLinkCameraOk) != 0; }, 60s);
   EXPECT_EQ(plc.run(PlcCommandCode::clear_error).code(), code(ResultCode::ok));
   s = plc.run(PlcCommandCode::capture, point, 0, 30s);
   EXPECT_EQ(s.code(), code(ResultCode::ok));
@@ -87,9 +82,7 @@ TEST(E2eCamera, ACameraThatNeverSendsIsCaptureTimeout) {
   o.camera_args = {"--drop-ratio", "1"};  // every GVSP packet dropped; GVCP answers as usual
   OwnCell cell("camera-silent", o);
   PlcClient plc(cell.plc_port());
-  ASSERT_EQ(plc.run(PlcCommandCode::new_job, 0, 31).code(), 0);
-  cell.position(0);
-  const std::uint16_t point = static_cast<std::uint16_t>(cell.frames().cell.session.observations[0].point + 1);
+  const std::uint16_t point = start_job_at_first_observation(cell, plc, 31);
   const StateBlock s = plc.run(PlcCommandCode::capture, point, 0, 60s);
   EXPECT_EQ(s.code(), code(ResultCode::capture_timeout));
   EXPECT_EQ(s.state(), state(PlcStateValue::error));
@@ -102,9 +95,7 @@ TEST(E2eCamera, ACameraThatNeverSendsIsCaptureTimeout) {
 TEST(E2eCamera, FramesOfTheWrongSizeAreCameraUnavailable) {
   OwnCell cell("camera-size", {"127.0.0.32"});
   PlcClient plc(cell.plc_port());
-  ASSERT_EQ(plc.run(PlcCommandCode::new_job, 0, 32).code(), 0);
-  cell.position(0);
-  const std::uint16_t point = static_cast<std::uint16_t>(cell.frames().cell.session.observations[0].point + 1);
+  const std::uint16_t point = start_job_at_first_observation(cell, plc, 32);
   cell.camera_fault("width 1024");  // the leader now says 1024 wide; the daemon expects 2048
   const StateBlock s = plc.run(PlcCommandCode::capture, point, 0, 60s);
   EXPECT_EQ(s.code(), code(ResultCode::camera_unavailable));

@@ -18,17 +18,6 @@ std::uint16_t code(ResultCode c) { return static_cast<std::uint16_t>(c); }
 std::uint16_t state(PlcStateValue s) { return static_cast<std::uint16_t>(s); }
 
 // Polls until the link flags satisfy `pred`. Throws on timeout.
-StateBlock wait_flags(PlcClient& plc, const std::function<bool(std::uint16_t)>& pred, std::chrono::milliseconds timeout) {
-  const auto deadline = std::chrono::steady_clock::now() + timeout;
-  for (;;) {
-    const StateBlock s = plc.state();
-    if (pred(s.link_flags())) return s;
-    if (std::chrono::steady_clock::now() > deadline)
-      throw std::runtime_error("link_flags never reached the expected value (now " + std::to_string(s.link_flags()) + ")");
-    std::this_thread::sleep_for(10ms);
-  }
-}
-
 void expect_clear_error_to_idle(PlcClient& plc) {
   const StateBlock s = plc.run(PlcCommandCode::clear_error);
   EXPECT_EQ(s.code(), code(ResultCode::ok));
@@ -39,7 +28,7 @@ TEST(E2eCodes, CommandsDecidedAtOnce) {
   OwnCell cell("codes-immediate", {"127.0.0.23"});
   PlcClient plc(cell.plc_port());
   // The stillness window (200 ms) fills after the robot simulator's first samples.
-  StateBlock s = wait_flags(plc, [](std::uint16_t f) { return (f & kAllLinks) == kAllLinks; }, 5s);
+  StateBlock s = plc.wait_flags([](std::uint16_t f) { return (f & kAllLinks) == kAllLinks; }, 5s);
   EXPECT_EQ(s.state(), state(PlcStateValue::idle));
 
   s = plc.run(PlcCommandCode::capture, 1);
@@ -123,7 +112,7 @@ TEST(E2eCodes, JitteringRobotGivesRobotMoving) {
   ASSERT_EQ(plc.run(PlcCommandCode::new_job, 0, 7).code(), 0);
   cell.position(0);
   cell.robot_command("jitter 0.5 0.05");
-  StateBlock s = wait_flags(plc, [](std::uint16_t f) { return (f & kLinkRobotStill) == 0; }, 5s);
+  StateBlock s = plc.wait_flags([](std::uint16_t f) { return (f & kLinkRobotStill) == 0; }, 5s);
   EXPECT_EQ(s.link_flags() & (kLinkCameraOk | kLinkRobotOk | kLinkPoseFresh), kLinkCameraOk | kLinkRobotOk | kLinkPoseFresh);
   s = plc.run(PlcCommandCode::capture, 1, 0, 20s);  // waits still_wait_ms (1.5 s) for stillness
   EXPECT_EQ(s.code(), code(ResultCode::robot_moving));
@@ -132,7 +121,7 @@ TEST(E2eCodes, JitteringRobotGivesRobotMoving) {
   EXPECT_EQ(s.link_flags() & kLinkRobotStill, 0);
   EXPECT_EQ(s.link_flags() & kLinkPoseFresh, kLinkPoseFresh);
   cell.robot_command("jitter 0 0");
-  wait_flags(plc, [](std::uint16_t f) { return (f & kAllLinks) == kAllLinks; }, 5s);
+  plc.wait_flags([](std::uint16_t f) { return (f & kAllLinks) == kAllLinks; }, 5s);
   expect_clear_error_to_idle(plc);
   s = plc.run(PlcCommandCode::capture, 1);
   EXPECT_EQ(s.code(), code(ResultCode::ok));
@@ -145,7 +134,7 @@ TEST(E2eCodes, SilentRobotGivesPoseStale) {
   ASSERT_EQ(plc.run(PlcCommandCode::new_job, 0, 8).code(), 0);
   cell.position(0);
   cell.robot_command("silent on");
-  StateBlock s = wait_flags(plc, [](std::uint16_t f) { return (f & kLinkPoseFresh) == 0; }, 5s);
+  StateBlock s = plc.wait_flags([](std::uint16_t f) { return (f & kLinkPoseFresh) == 0; }, 5s);
   // Idle with the pose link down: FAULT.
   s = plc.wait_state(PlcStateValue::fault, 5s);
   EXPECT_EQ(s.link_flags() & kLinkCameraOk, kLinkCameraOk);
@@ -156,7 +145,7 @@ TEST(E2eCodes, SilentRobotGivesPoseStale) {
   EXPECT_EQ(s.images(), 0);
   EXPECT_EQ(s.link_flags() & kLinkPoseFresh, 0);
   cell.robot_command("silent off");
-  wait_flags(plc, [](std::uint16_t f) { return (f & kAllLinks) == kAllLinks; }, 10s);
+  plc.wait_flags([](std::uint16_t f) { return (f & kAllLinks) == kAllLinks; }, 10s);
   expect_clear_error_to_idle(plc);
   s = plc.run(PlcCommandCode::capture, 1);
   EXPECT_EQ(s.code(), code(ResultCode::ok));
@@ -179,7 +168,7 @@ TEST(E2eCodes, CommandWhileBusyGivesBusyAndChangesNothing) {
   cell.move_robot(k, 1500, false);
   // Ask only once the daemon sees the motion (else the first milliseconds of a smooth move pass
   // for still).
-  wait_flags(plc, [](std::uint16_t f) { return (f & kLinkRobotStill) == 0; }, 3s);
+  plc.wait_flags([](std::uint16_t f) { return (f & kLinkRobotStill) == 0; }, 3s);
   const std::uint16_t capture_id = plc.send(PlcCommandCode::capture, 2);
   StateBlock s = plc.wait_state(PlcStateValue::busy, 2s);
 

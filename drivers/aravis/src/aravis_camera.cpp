@@ -208,11 +208,14 @@ bool AravisCamera::Impl::build_stream(Connection& c, std::string& error) {
       error = c.description + ": cannot create the stream: " + take_error(gerr);
       return false;
     }
-    // The UDP receiver's (used without the packet socket) buffer: a whole frame (the kernel
-    // doubles it for its overhead, up to net.core.rmem_max). aravis' default leaves the
-    // kernel's 208 kB, which loses most of a multi-megabyte burst.
+    // The UDP receiver's (used without the packet socket) buffer: two frames, so a frame still
+    // queued when the next one arrives, or a receive thread kept from its core for a while,
+    // loses nothing. The kernel caps the request at net.core.rmem_max (and doubles it for its
+    // per-packet overhead). aravis' default leaves the kernel's 208 kB, which loses most of a
+    // multi-megabyte burst.
     if (ARV_IS_GV_STREAM(c.stream))
-      g_object_set(c.stream, "socket-buffer", ARV_GV_STREAM_SOCKET_BUFFER_AUTO, "socket-buffer-size", 0, nullptr);
+      g_object_set(c.stream, "socket-buffer", ARV_GV_STREAM_SOCKET_BUFFER_FIXED, "socket-buffer-size",
+                   static_cast<gint>(std::min<std::size_t>(std::size_t{2} * c.payload, std::size_t{1} << 30)), nullptr);
     for (int i = 0; i < options.stream_buffers; ++i)
       arv_stream_push_buffer(c.stream, arv_buffer_new_allocate(c.payload));
 

@@ -78,9 +78,9 @@ CameraHostReport check_camera_host(const AravisCameraOptions& options) noexcept 
       r.mtu = mtu_of(r.interface);
       r.speed_mbps = static_cast<int>(read_long("/sys/class/net/" + r.interface + "/speed"));
     }
-    // Without the packet socket aravis receives through a UDP socket whose buffer the link sets
-    // to one frame; the kernel caps the request at net.core.rmem_max (and doubles it for its
-    // per-packet overhead), so a smaller ceiling loses packets of every burst.
+    // Without the packet socket aravis receives through a UDP socket whose buffer the link asks
+    // to be two frames; the kernel caps the request at net.core.rmem_max (and doubles it for its
+    // per-packet overhead), so a ceiling below one frame loses packets of every burst.
     if (!r.packet_socket && r.rmem_max >= 0 && static_cast<std::uint64_t>(r.rmem_max) < r.frame_bytes)
       r.warnings.push_back("net.core.rmem_max is " + std::to_string(r.rmem_max) + " bytes, below one frame (" +
                            std::to_string(r.frame_bytes) + ") for the UDP receiver: raise it (docs/integrator-guide.md, \"The host\")");
@@ -101,7 +101,7 @@ CameraHostReport check_camera_host(const AravisCameraOptions& options) noexcept 
 std::string CameraHostReport::line() const {
   std::string s = std::string("camera host check: receiver ") +
                   (packet_socket ? "packet socket (AF_PACKET ring)"
-                                 : "UDP socket with a one-frame buffer (no packet socket: " + packet_socket_error +
+                                 : "UDP socket with a two-frame buffer request (no packet socket: " + packet_socket_error +
                                        "; it needs CAP_NET_RAW and AF_PACKET)") +
                   ", net.core.rmem_max " + (rmem_max < 0 ? std::string("unreadable") : std::to_string(rmem_max)) +
                   ", frame " + std::to_string(frame_bytes) + " bytes";
