@@ -6,6 +6,8 @@
 //            session.json and machine.json written atomically with fsync) before the ack.
 //   SOLVE    request_id written -> result published (the robust solve of the job, result.json
 //            and machine.json persisted).
+//   CAPTURE -> robot released: register 13 (state-block extension) equals the request_id: the
+//            frame and its pose are held, detection and persistence go on.
 //   NEW_JOB  right after the last SOLVE: what an outside PLC waits for while the report of that
 //            SOLVE is written (off the worker; bar 500 ms).
 // The CAPTURE's stages come from the daemon's own record of each capture (the "timing_ms" of its
@@ -30,6 +32,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "cellalign/daemon/controller.hpp"
 #include "harness.hpp"
 
 namespace {
@@ -46,19 +49,23 @@ double percentile(std::vector<double> v, double q) {
   return i + 1 < v.size() ? v[i] * (1 - f) + v[i + 1] * f : v[i];
 }
 
-// request_id written -> ack == id and not BUSY, polling every millisecond.
-double timed(PlcClient& plc, PlcCommandCode command, std::uint16_t point, std::uint16_t& code) {
+// request_id written -> ack == id and not BUSY, polling every millisecond. `released_ms`: when
+// register 13 (the frame and pose held, the robot may move) first equalled the id; -1 never.
+double timed(PlcClient& plc, PlcCommandCode command, std::uint16_t point, std::uint16_t& code, double* released_ms = nullptr) {
   // Parameters first (untimed), then the request_id (timed from here).
   const std::uint16_t id = static_cast<std::uint16_t>(plc.last_request_id() + 1);
   plc.write_block(static_cast<std::uint16_t>(command), 0, point, 0);
   const auto t0 = Clock::now();
   plc.write_request_id(id);
   plc.set_last_request_id(id);
+  if (released_ms != nullptr) *released_ms = -1;
   for (;;) {
     const StateBlock s = plc.state();
+    const double ms = std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+    if (released_ms != nullptr && *released_ms < 0 && s.r[cellalign::daemon::kRegisterExposureDone] == id) *released_ms = ms;
     if (s.ack() == id && s.state() != static_cast<std::uint16_t>(PlcStateValue::busy)) {
       code = s.code();
-      return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+      return ms;
     }
     if (Clock::now() - t0 > 60s) throw std::runtime_error("no acknowledgement within 60 s");
     std::this_thread::sleep_for(1ms);
@@ -104,16 +111,21 @@ int main(int argc, char** argv) {
     std::uint16_t code = 0;
     plc.run(PlcCommandCode::new_job, 0, 1);
     const std::size_t n_obs = cell.frames().cell.session.observations.size();
-    std::vector<double> capture_ms, solve_ms;
+    std::vector<double> capture_ms, released_ms, solve_ms;
     int refused = 0;
     for (int k = 0; k < captures; ++k) {
       const std::size_t obs = static_cast<std::size_t>(k) % n_obs;
       cell.position(obs);
       std::this_thread::sleep_for(250ms);  // settled: the stillness window (200 ms) is full
+      double released = -1;
       const double ms = timed(plc, PlcCommandCode::capture,
-                              static_cast<std::uint16_t>(cell.frames().cell.session.observations[obs].point + 1), code);
-      if (code != 0) ++refused;
-      else capture_ms.push_back(ms);
+                              static_cast<std::uint16_t>(cell.frames().cell.session.observations[obs].point + 1), code, &released);
+      if (code != 0) {
+        ++refused;
+      } else {
+        capture_ms.push_back(ms);
+        if (released >= 0) released_ms.push_back(released);
+      }
     }
     for (int k = 0; k < solves; ++k) {
       const double ms = timed(plc, PlcCommandCode::solve, 0, code);
@@ -131,6 +143,7 @@ int main(int argc, char** argv) {
     std::printf("|%s|%s|%s|%s|%s|%s|\n", std::string(36, '-').c_str(), std::string(7, '-').c_str(),
                 std::string(10, '-').c_str(), std::string(10, '-').c_str(), std::string(10, '-').c_str(),
                 std::string(10, '-').c_str());
+    if (!released_ms.empty()) row("CAPTURE -> robot released (ms)", released_ms);
     if (!capture_ms.empty()) row("CAPTURE (ms)", capture_ms);
     for (const auto& [stage, v] : capture_stages(solved)) row(("  " + stage + " (ms)").c_str(), v);
     row("SOLVE (ms)", solve_ms);
@@ -145,7 +158,9 @@ int main(int argc, char** argv) {
     std::printf("bar: CAPTURE p95 %.1f ms <= 300 ms (stillness window + 100): %s\n", capture_p95, capture_p95 <= 300 ? "met" : "MISSED");
     std::printf("bar: NEW_JOB after SOLVE %.1f ms <= 500 ms: %s\n", new_job_ms, new_job_ms <= 500 ? "met" : "MISSED");
     std::printf("bar: no hidden camera retry: %s\n", retries.retriggers + retries.stream_rebuilds == 0 ? "met" : "MISSED");
-    ok = ok && capture_p95 <= 300 && new_job_ms <= 500 && retries.retriggers + retries.stream_rebuilds == 0;
+    std::printf("robot released (register 13) seen before the acknowledgement in %zu of %zu captures\n", released_ms.size(),
+                capture_ms.size());
+    ok = ok && released_ms.size() == capture_ms.size() && capture_p95 <= 300 && new_job_ms <= 500 && retries.retriggers + retries.stream_rebuilds == 0;
     return ok ? 0 : 1;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "bench_plc_job: %s\n", e.what());

@@ -5,7 +5,9 @@
 //   the camera killed during a job: CAMERA_UNAVAILABLE (5), FAULT while it is gone, and the
 //     captures succeed again once it is back;
 //   a camera that answers commands but never sends a frame: CAPTURE_TIMEOUT (6);
-//   a camera whose frames change size behind the daemon's back: CAMERA_UNAVAILABLE (5).
+//   a camera whose frames change size behind the daemon's back: CAMERA_UNAVAILABLE (5);
+//   and the release at exposure (register 13, our extension): set to the CAPTURE's request_id
+//   while it is still BUSY, never for a capture refused before its frame.
 #include <gtest/gtest.h>
 
 #include <fstream>
@@ -14,6 +16,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include "cellalign/daemon/controller.hpp"
 #include "harness.hpp"
 
 namespace cellalign::e2e {
@@ -104,6 +107,35 @@ TEST(E2eCamera, FramesOfTheWrongSizeAreCameraUnavailable) {
   const std::vector<int> codes = wait_capture_codes(cell, 1);
   ASSERT_EQ(codes.size(), 1u);
   EXPECT_EQ(codes[0], static_cast<int>(ResultCode::camera_unavailable));
+}
+
+TEST(E2eCamera, TheRobotIsReleasedWhenTheFrameIsTakenBeforeTheAcknowledgement) {
+  OwnCell cell("camera-release", {"127.0.0.33"});
+  PlcClient plc(cell.plc_port());
+  const std::uint16_t point = start_job_at_first_observation(cell, plc, 33);
+  const std::uint16_t id = plc.send(PlcCommandCode::capture, point);
+  bool released_while_busy = false;
+  StateBlock s;
+  const auto deadline = std::chrono::steady_clock::now() + 30s;
+  for (;;) {
+    s = plc.state();
+    if (s.ack() == id && s.state() != state(PlcStateValue::busy)) break;
+    if (s.r[daemon::kRegisterExposureDone] == id) released_while_busy = true;
+    ASSERT_LT(std::chrono::steady_clock::now(), deadline) << "no acknowledgement";
+    std::this_thread::sleep_for(1ms);
+  }
+  EXPECT_EQ(s.code(), code(ResultCode::ok));
+  // Detection and storing (about 100 ms here) follow the release: it is seen while BUSY.
+  EXPECT_TRUE(released_while_busy);
+  EXPECT_EQ(s.r[daemon::kRegisterExposureDone], id);
+
+  // Refused before any frame (the pose stream silent): acknowledged, never released.
+  cell.robot_command("silent on");
+  plc.wait_flags([](std::uint16_t f) { return (f & kLinkPoseFresh) == 0; }, 5s);
+  s = plc.run(PlcCommandCode::capture, point);
+  EXPECT_EQ(s.code(), code(ResultCode::pose_stale));
+  EXPECT_EQ(s.r[daemon::kRegisterExposureDone], id);  // still the earlier capture's
+  cell.robot_command("silent off");
 }
 
 }  // namespace

@@ -416,6 +416,11 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
                   still_at_frame.rotation_deg);
     return refuse(ResultCode::robot_moving, why);
   }
+  // The frame and its pose are held: the robot may move on while detection and persistence
+  // go on (register 13, docs/plc-interface.md; as Cognex's Exposure Complete). The CAPTURE's
+  // result still follows in ack_request_id / result_code.
+  exposure_done_request_id_.store(p.command.request_id, std::memory_order_relaxed);
+  changed();
 
   facts.pose_wait_ms = ms_since(t_pose);
   // 4. Detection.
@@ -682,8 +687,13 @@ std::uint16_t CellController::link_flags(bool& links_ok) const noexcept {
 PlcStateRegisters CellController::registers(std::uint16_t heartbeat) const noexcept {
   bool links_ok = false;
   const std::uint16_t flags = link_flags(links_ok);
-  std::lock_guard lock(mutex_);
-  return machine_.registers(heartbeat, flags, links_ok, config_.plc.float_word_order);
+  PlcStateRegisters r{};
+  {
+    std::lock_guard lock(mutex_);
+    r = machine_.registers(heartbeat, flags, links_ok, config_.plc.float_word_order);
+  }
+  r[kRegisterExposureDone] = exposure_done_request_id_.load(std::memory_order_relaxed);
+  return r;
 }
 
 std::string CellController::status_line() const {

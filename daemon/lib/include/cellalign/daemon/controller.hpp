@@ -63,6 +63,11 @@ struct CommandRecord {
   std::string detail;
 };
 
+// State-block extension (docs/plc-interface.md): the request_id of the last CAPTURE whose frame
+// and pose are held, set before detection and persistence; the robot may move once it equals
+// the request_id the PLC wrote.
+constexpr std::size_t kRegisterExposureDone = 13;
+
 class CellController {
  public:
   CellController(const DaemonConfig& config, ControllerPorts ports, JobStore& store, Clock& clock);
@@ -155,6 +160,7 @@ class CellController {
   std::atomic<bool> plc_heartbeat_ok_{true};
   std::atomic<std::uint64_t> dropped_events_{0};
   std::atomic<HostTimeNs> operation_started_ns_{0};
+  std::atomic<std::uint16_t> exposure_done_request_id_{0};
   int fault_hang_ms_ = 0;
   CaptureRetries capture_retries_;  // of the capture the worker runs (worker only)
   // Last members: destroyed first, so their queued tasks still find the store.
