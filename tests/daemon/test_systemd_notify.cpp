@@ -576,10 +576,11 @@ TEST_F(NotifyTest, AWorkerHungPastItsBoundStopsThePings) {
   EXPECT_GE(watchdogs_during(2s), 3u);  // idle: the worker loop turns
   ASSERT_TRUE(send_command(port_, 1, 1, 0, 7)) << "NEW_JOB not written";
   const auto sent = Clock::now();
-  // Pings may go on until the bound (1.5 s) has passed; none from then + one ping period on.
-  std::this_thread::sleep_until(sent + 1500ms + 400ms);
+  // Pings may go on until the bound (1.5 s) has passed; none from then + WatchdogSec (1 s) on:
+  // systemd would have killed the service by then.
+  std::this_thread::sleep_until(sent + 1500ms + 1s);
   const std::size_t from = socket_->size();
-  std::this_thread::sleep_until(sent + 1500ms + 400ms + 1s);
+  std::this_thread::sleep_until(sent + 1500ms + 1s + 1s);
   EXPECT_EQ(socket_->count_line("WATCHDOG=1", from), 0u) << "pings went on with the worker hung";
   expect_plc_alive();
 }
