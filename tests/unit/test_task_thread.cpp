@@ -94,12 +94,5 @@ TEST(TaskThread, StopRunsQueuedTasksUnlessTheyMayBeDropped) {
   EXPECT_EQ(dropped.load(), 1);  // the running task only
 }
 
-TEST(TaskThread, TurnsWhileIdleForTheWatchdog) {
-  TaskThread t("test-turns");
-  const std::uint64_t before = t.turns();
-  std::this_thread::sleep_for(350ms);  // the idle wait times out every 100 ms
-  EXPECT_GE(t.turns(), before + 2);
-}
-
 }  // namespace
 }  // namespace cellalign::daemon

@@ -705,7 +705,8 @@ std::string CellController::status_line() const {
                 to_string(machine_.state(links_ok)), machine_.job_number(), machine_.captures().size(),
                 machine_.points_covered(), (flags & kLinkCameraOk) ? "ok" : "down", (flags & kLinkRobotOk) ? "ok" : "down",
                 (flags & kLinkPoseFresh) ? "" : " (pose stale)", (flags & kLinkRobotStill) ? ", still" : "");
-  return line;
+  const std::uint64_t dropped = dropped_events_.load(std::memory_order_relaxed);
+  return dropped == 0 ? std::string(line) : std::string(line) + "; " + std::to_string(dropped) + " log events lost (out of memory)";
 }
 
 JobMachine CellController::machine_snapshot() const {

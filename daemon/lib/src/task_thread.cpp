@@ -56,11 +56,6 @@ std::uint64_t TaskThread::tasks_failed() const noexcept {
   return failed_;
 }
 
-std::uint64_t TaskThread::turns() const noexcept {
-  std::lock_guard lock(mutex_);
-  return turns_;
-}
-
 void TaskThread::run() noexcept {
   (void)::pthread_setname_np(::pthread_self(), name_.substr(0, 15).c_str());
   // Linux gives each thread its own nice value (setpriority on the thread id).
@@ -74,9 +69,7 @@ void TaskThread::run() noexcept {
     std::function<void()> task;
     {
       std::unique_lock lock(mutex_);
-      // The timeout turns the loop while idle, so a watchdog sees the thread alive.
-      wake_.wait_for(lock, std::chrono::milliseconds(100), [&] { return stopping_ || !queue_.empty(); });
-      ++turns_;
+      wake_.wait(lock, [&] { return stopping_ || !queue_.empty(); });
       if (queue_.empty()) {
         done_.notify_all();
         if (stopping_) return;
@@ -96,7 +89,6 @@ void TaskThread::run() noexcept {
       std::lock_guard lock(mutex_);
       running_task_ = false;
       ++run_;
-      ++turns_;
       if (!ok) ++failed_;
     }
     done_.notify_all();

@@ -106,8 +106,6 @@ class CellController {
   // Waits until the log and report threads have written everything queued (tests, replay, a
   // clean stop); true when they have within the timeout.
   bool wait_background_idle(std::chrono::milliseconds timeout) const noexcept;
-  // Log lines and events lost because they could not be queued (out of memory).
-  std::uint64_t dropped_events() const noexcept { return dropped_events_.load(std::memory_order_relaxed); }
 
   JobMachine machine_snapshot() const;
   std::optional<CommandRecord> last_record() const;
@@ -158,7 +156,7 @@ class CellController {
   bool commands_since_restore_ = false;  // capture attempts (frames named after them)
   std::atomic<std::uint64_t> worker_ticks_{0};
   std::atomic<bool> plc_heartbeat_ok_{true};
-  std::atomic<std::uint64_t> dropped_events_{0};
+  std::atomic<std::uint64_t> dropped_events_{0};  // log lines and events not queued (out of memory); in status_line()
   std::atomic<HostTimeNs> operation_started_ns_{0};
   std::atomic<std::uint16_t> exposure_done_request_id_{0};
   int fault_hang_ms_ = 0;

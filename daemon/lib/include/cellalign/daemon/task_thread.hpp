@@ -38,8 +38,6 @@ class TaskThread {
   bool wait_idle(std::chrono::milliseconds timeout) const noexcept;
   std::uint64_t tasks_run() const noexcept;
   std::uint64_t tasks_failed() const noexcept;
-  // Changes whenever the thread finishes a task or finds its queue empty (the watchdog's view).
-  std::uint64_t turns() const noexcept;
 
  private:
   void run() noexcept;
@@ -52,7 +50,7 @@ class TaskThread {
   std::deque<std::function<void()>> queue_;
   bool running_task_ = false;
   bool stopping_ = false;
-  std::uint64_t run_ = 0, failed_ = 0, turns_ = 0;
+  std::uint64_t run_ = 0, failed_ = 0;
   std::thread thread_;
 };
 
