@@ -1,5 +1,7 @@
 #include "cellalign/hole_correction.hpp"
 
+#include "cellalign/detection_json.hpp"
+
 #include <algorithm>
 #include <cmath>
 
@@ -106,7 +108,8 @@ HoleCorrectionReport correct_hole_centres(Session& session, const SolveProblem& 
                           {"quality", t.quality},
                           {"perspective_corrected", true},
                           {"plane_normal_camera", {normal.x(), normal.y(), normal.z()}},
-                          {"uncorrected_centre_px", {first.x(), first.y()}}};
+                          {"uncorrected_centre_px", {first.x(), first.y()}},
+                          {"edges", detection_edges_to_json(t.edges)}};
     // What the capture recorded besides the centre (frame id, timestamps) stays.
     if (o.detection.is_object())
       for (const auto& [key, value] : o.detection.items())

@@ -4,6 +4,7 @@
 #include "files.hpp"
 
 #include "cellalign/detection.hpp"
+#include "cellalign/detection_json.hpp"
 #include "cellalign/render_scenes.hpp"
 #include "cellalign/session.hpp"
 
@@ -96,12 +97,7 @@ nlohmann::json report_json(const std::string& image, const DetectionReport& r) {
     t["quality"] = d.quality;
     t["perspective_corrected"] = d.perspective_corrected;
     t["note"] = d.note;
-    t["edges"] = nlohmann::json::array();
-    for (const Ellipse& e : d.edges)
-      t["edges"].push_back({{"centre_undistorted_px", {e.centre.x(), e.centre.y()}},
-                            {"semi_major_px", e.semi_major},
-                            {"semi_minor_px", e.semi_minor},
-                            {"angle_deg", e.angle_rad * 180.0 / 3.14159265358979323846}});
+    t["edges"] = detection_edges_to_json(d.edges);
     j["targets"].push_back(t);
   }
   return j;

@@ -64,15 +64,17 @@ int run_report(const ReportArgs& a) {
                               {"verdict", report.verdict},
                               {"tiles", report.tiles},
                               {"crops", report.crops},
+                              {"crops_at_capture", report.crops_at_capture},
                               {"used", report.used},
                               {"rejected", report.rejected},
                               {"refused_captures", report.refused_captures},
                               {"warnings", report.warnings}};
     std::cout << j.dump(2) << "\n";
   } else {
-    std::printf("%s: %.1f kB (%.1f kB images), verdict %s, %zu captures (%zu used, %zu rejected, %zu refused), %zu crops\n",
+    std::printf("%s: %.1f kB (%.1f kB images), verdict %s, %zu captures (%zu used, %zu rejected, %zu refused), %zu crops (%zu cut at capture)\n",
                 out.c_str(), static_cast<double>(report.html.size()) / 1024.0, static_cast<double>(report.image_bytes) / 1024.0,
-                report.verdict.c_str(), report.tiles, report.used, report.rejected, report.refused_captures, report.crops);
+                report.verdict.c_str(), report.tiles, report.used, report.rejected, report.refused_captures, report.crops,
+                report.crops_at_capture);
   }
   return trustworthy ? kExitOk : kExitSolveFailed;
 }

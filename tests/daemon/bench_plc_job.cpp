@@ -10,10 +10,12 @@
 //            frame and its pose are held, detection and persistence go on.
 //   NEW_JOB  right after the last SOLVE: what an outside PLC waits for while the report of that
 //            SOLVE is written (off the worker; bar 500 ms).
+//   report   the job's report.html (make_alignment_report on the solved job, in this process,
+//            three times): crops cut at capture time, so no frame is decoded (bar 1 s each).
 // The CAPTURE's stages come from the daemon's own record of each capture (the "timing_ms" of its
 // events.jsonl line): stillness wait, trigger to frame, pose wait, detection, frame write, pose
 // log wait, persistence. Bars (exit 1 when missed): CAPTURE p95 <= stillness window + 100 ms;
-// NEW_JOB after SOLVE <= 500 ms; no hidden camera retry.
+// NEW_JOB after SOLVE <= 500 ms; the report <= 1 s, every crop from capture; no hidden camera retry.
 // The robot is positioned before each CAPTURE and has settled (not timed). The PLC polls the
 // state block every millisecond.
 //
@@ -33,6 +35,7 @@
 #include <nlohmann/json.hpp>
 
 #include "cellalign/daemon/controller.hpp"
+#include "cellalign/daemon/report.hpp"
 #include "harness.hpp"
 
 namespace {
@@ -136,6 +139,20 @@ int main(int argc, char** argv) {
     // NEW_JOB right after the last SOLVE, as an outside PLC sends it.
     const double new_job_ms = timed(plc, PlcCommandCode::new_job, 0, code);
     if (code != 0) std::fprintf(stderr, "NEW_JOB after SOLVE: %s\n", to_string(static_cast<ResultCode>(code)));
+    // The daemon's own report of the last SOLVE first (its report thread wrote the crops before
+    // it), then the report again here, timed.
+    const auto report_deadline = Clock::now() + 120s;
+    while (!std::filesystem::exists(solved / "report.html") && Clock::now() < report_deadline) std::this_thread::sleep_for(50ms);
+    const bool daemon_report = std::filesystem::exists(solved / "report.html");
+    std::vector<double> report_ms;
+    std::size_t crops_at_capture = 0, crops = 0;
+    for (int k = 0; k < 3; ++k) {
+      const auto t0 = Clock::now();
+      const cellalign::daemon::AlignmentReport report = cellalign::daemon::make_alignment_report(solved, {});
+      report_ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+      crops_at_capture = report.crops_at_capture;
+      crops = report.crops;
+    }
     std::printf("bench_plc_job: cellalignd over loopback, fake GigE camera %s (2048 x 1712 Mono8), robot simulator over RSI,\n"
                 "state directory %s; %d captures (%d refused), %d solves of them; PLC polls every 1 ms\n\n",
                 address.c_str(), cell.state_directory().c_str(), captures, refused, solves);
@@ -148,6 +165,7 @@ int main(int argc, char** argv) {
     for (const auto& [stage, v] : capture_stages(solved)) row(("  " + stage + " (ms)").c_str(), v);
     row("SOLVE (ms)", solve_ms);
     row("NEW_JOB right after SOLVE (ms)", {new_job_ms});
+    row("report of the job (ms)", report_ms);
     const CaptureRetryTotals retries = cellalign::daemon::read_capture_retries(solved);
     std::printf("\ncamera link: %llu re-triggers, %llu stream rebuilds in %llu captures\n",
                 static_cast<unsigned long long>(retries.retriggers), static_cast<unsigned long long>(retries.stream_rebuilds),
@@ -157,10 +175,16 @@ int main(int argc, char** argv) {
     const double capture_p95 = capture_ms.empty() ? 1e9 : percentile(capture_ms, 0.95);
     std::printf("bar: CAPTURE p95 %.1f ms <= 300 ms (stillness window + 100): %s\n", capture_p95, capture_p95 <= 300 ? "met" : "MISSED");
     std::printf("bar: NEW_JOB after SOLVE %.1f ms <= 500 ms: %s\n", new_job_ms, new_job_ms <= 500 ? "met" : "MISSED");
+    const double report_max = *std::max_element(report_ms.begin(), report_ms.end());
+    std::printf("report: runs %.0f, %.0f, %.0f ms; %zu crops, %zu of them cut at capture; the daemon wrote its own: %s\n",
+                report_ms[0], report_ms[1], report_ms[2], crops, crops_at_capture, daemon_report ? "yes" : "NO");
+    const bool report_ok = daemon_report && report_max <= 1000 && crops_at_capture == static_cast<std::size_t>(captures - refused);
+    std::printf("bar: report of %d captures <= 1000 ms in each of 3 runs, every crop cut at capture: %s\n", captures - refused,
+                report_ok ? "met" : "MISSED");
     std::printf("bar: no hidden camera retry: %s\n", retries.retriggers + retries.stream_rebuilds == 0 ? "met" : "MISSED");
     std::printf("robot released (register 13) seen before the acknowledgement in %zu of %zu captures\n", released_ms.size(),
                 capture_ms.size());
-    ok = ok && released_ms.size() == capture_ms.size() && capture_p95 <= 300 && new_job_ms <= 500 && retries.retriggers + retries.stream_rebuilds == 0;
+    ok = ok && report_ok && released_ms.size() == capture_ms.size() && capture_p95 <= 300 && new_job_ms <= 500 && retries.retriggers + retries.stream_rebuilds == 0;
     return ok ? 0 : 1;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "bench_plc_job: %s\n", e.what());

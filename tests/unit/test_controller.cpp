@@ -16,7 +16,9 @@
 
 #include "cellalign/daemon/config.hpp"
 #include "cellalign/daemon/controller.hpp"
+#include "cellalign/daemon/files.hpp"
 #include "cellalign/daemon/job_store.hpp"
+#include "cellalign/image.hpp"
 #include "cellalign/render.hpp"
 #include "cellalign/render_scenes.hpp"
 #include "cellalign/session.hpp"
@@ -60,7 +62,8 @@ class ControllerStorage : public ::testing::Test {
     fs::create_directories(dir_);
     config_ = parse_config(config_text(dir_ / "state", 2), dir_ / "cellalign.json");
     const RenderScene scene = paper_ring_scene(220, 10, 30, {1200, 1000}, 5);
-    camera_ = std::make_unique<SelectedFrameCamera>(std::vector<GreyImage>{render_frame(scene).image});
+    frame_ = render_frame(scene).image;
+    camera_ = std::make_unique<SelectedFrameCamera>(std::vector<GreyImage>{frame_});
     feeder_ = std::thread([this] {
       // A still robot at 250 Hz.
       std::uint64_t seq = 0;
@@ -105,6 +108,7 @@ class ControllerStorage : public ::testing::Test {
   }
 
   fs::path dir_;
+  GreyImage frame_;
   DaemonConfig config_;
   std::unique_ptr<SelectedFrameCamera> camera_;
   PoseStore poses_;
@@ -218,6 +222,44 @@ TEST_F(ControllerStorage, FilesystemFullThenReadOnlyMidJobIsStorageFailedAndLose
   ASSERT_TRUE(small.set_read_only(false));
   EXPECT_EQ(run(*c, PlcCommandCode::capture, 3), ResultCode::ok);
   EXPECT_EQ(observations_on_disk(job), 3u);
+}
+
+// The report's crop: cut from the frame in memory at CAPTURE, written off the worker into
+// crops/, named with its place in the frame by the capture's detection, beside the fitted edges.
+// The frames/ folder still counts capture attempts alone (a restored job names its next frame
+// after them).
+TEST_F(ControllerStorage, CaptureCutsTheReportCropAndWritesItOffTheWorker) {
+  JobStore store(dir_ / "state", 2);
+  ASSERT_TRUE(store.open().ok());
+  {
+    auto c = controller(store);
+    ASSERT_EQ(run(*c, PlcCommandCode::new_job, 0, 1), ResultCode::ok);
+    ASSERT_EQ(run(*c, PlcCommandCode::capture, 1), ResultCode::ok);
+    ASSERT_TRUE(c->wait_background_idle(std::chrono::seconds(30)));
+    const JobCapture cap = c->machine_snapshot().captures().back();
+    ASSERT_TRUE(cap.detection.contains("edges"));
+    ASSERT_FALSE(cap.detection["edges"].empty());
+    const double outer = cap.detection["edges"][0]["semi_major_px"].get<double>();
+    const ImageCrop want = crop_square(frame_.view(), cap.pixel.x(), cap.pixel.y(), target_crop_half_px(outer));
+    ASSERT_TRUE(cap.detection.contains("crop"));
+    const json& crop = cap.detection["crop"];
+    EXPECT_EQ(crop["origin_px"][0].get<int>(), want.x0);
+    EXPECT_EQ(crop["origin_px"][1].get<int>(), want.y0);
+    const fs::path job = store.job_directory(c->machine_snapshot().job_serial());
+    const GreyImage written = files::read_grey_image(job / crop["file"].get<std::string>());
+    EXPECT_EQ(written.width, want.image.width);
+    EXPECT_EQ(written.height, want.image.height);
+    EXPECT_TRUE(written.pixels == want.image.pixels) << "the crop is the frame's pixels, losslessly";
+    // The session on disk names it too (the report reads the session).
+    std::ifstream in(job / "session.json");
+    std::stringstream text;
+    text << in.rdbuf();
+    EXPECT_EQ(parse_session_text(text.str()).observations.front().detection["crop"], crop);
+  }
+  auto again = controller(store);
+  ASSERT_EQ(again->restore().find("restore failed"), std::string::npos);
+  ASSERT_EQ(run(*again, PlcCommandCode::capture, 1), ResultCode::ok);
+  EXPECT_EQ(again->machine_snapshot().captures().back().frame_file, "frames/capture_002_p1.png");
 }
 
 TEST_F(ControllerStorage, UnusableStateDirectoryRefusesNewJobs) {

@@ -2,6 +2,8 @@
 // self-contained, every figure present, the frame numbers of result.json, a size bound, the
 // reprojection against the solver's residuals, bad input, and a headless Chromium rendering.
 #include "cellalign/daemon/report.hpp"
+#include "cellalign/daemon/files.hpp"
+#include "cellalign/image.hpp"
 #include "cellalign/session.hpp"
 #include "cli_runner.hpp"
 
@@ -246,6 +248,42 @@ TEST(Report, MissingFrameOrForeignPathGivesATileWithoutCrop) {
   EXPECT_EQ(r.crops, 3u);
   EXPECT_GE(r.warnings.size(), 2u);
   EXPECT_NE(r.html.find("frame path outside the job directory"), std::string::npos);
+}
+
+// The daemon cuts each capture's crop while the frame is in memory (controller, crops/): the
+// report then draws the same tiles from the crops alone, the frames gone.
+TEST(Report, CropsCutAtCaptureGiveTheSameTilesWithoutTheFrames) {
+  JobCopy copy("paper_cell_1x6");
+  ReportOptions options = fixed_options();
+  options.redetect_edges = false;  // the recorded detections carry no edges: none drawn either way
+  const AlignmentReport from_frames = cellalign::daemon::make_alignment_report(copy.dir(), options);
+  ASSERT_EQ(from_frames.crops, 6u);
+  EXPECT_EQ(from_frames.crops_at_capture, 0u);
+  json session = load(copy.dir() / "session.json");
+  fs::create_directories(copy.dir() / "crops");
+  for (std::size_t k = 0; k < session["observations"].size(); ++k) {
+    json& o = session["observations"][k];
+    const fs::path frame = copy.dir() / o["image"].get<std::string>();
+    const cellalign::GreyImage image = cellalign::files::read_grey_image(frame);
+    // The largest crop the report draws (half side 700 px), so every tile lies inside it.
+    const cellalign::ImageCrop crop = cellalign::crop_square(image.view(), o["pixel"][0].get<double>(), o["pixel"][1].get<double>(), 700);
+    ASSERT_FALSE(crop.image.pixels.empty());
+    const std::string file = "crops/capture_" + std::to_string(k) + ".png";
+    cellalign::files::write_grey_png(copy.dir() / file, crop.image);
+    o["detection"]["crop"] = {{"file", file}, {"origin_px", {crop.x0, crop.y0}}};
+    fs::remove(frame);
+  }
+  std::ofstream(copy.dir() / "session.json") << session.dump();
+  const AlignmentReport from_crops = cellalign::daemon::make_alignment_report(copy.dir(), options);
+  EXPECT_EQ(from_crops.crops, 6u);
+  EXPECT_EQ(from_crops.crops_at_capture, 6u);
+  EXPECT_EQ(from_crops.image_bytes, from_frames.image_bytes);
+  EXPECT_EQ(from_crops.html, from_frames.html);
+  // A crop that does not hold: the tile goes without, named (the frame is gone too).
+  std::ofstream(copy.dir() / "crops" / "capture_0.png") << "not a png";
+  const AlignmentReport damaged = cellalign::daemon::make_alignment_report(copy.dir(), options);
+  EXPECT_EQ(damaged.crops, 5u);
+  EXPECT_EQ(damaged.crops_at_capture, 5u);
 }
 
 TEST(Report, RefusedCapturesFromTheCommandLogGetTheirOwnTile) {

@@ -27,4 +27,22 @@ struct GreyImage {
   }
 };
 
+// A square cut out of a frame around a detected target, taken at capture time while the frame is
+// in memory, so the report need not decode the whole frame again (docs/daemon.md, "Crops").
+// (x0, y0): the frame pixel of the crop's pixel (0, 0). The square is clipped to the frame.
+struct ImageCrop {
+  GreyImage image;
+  int x0 = 0;
+  int y0 = 0;
+};
+
+// Half the side of the report's crop around a target whose outermost fitted edge has this semi
+// major axis (px): the edge and a margin of 45 %, between 16 and 700 px.
+double target_crop_half_px(double outer_semi_major_px) noexcept;
+
+// The square of side round(2 half_px) centred on (u, v) (pixel-centre convention as in the
+// report: its first column is round(u - side / 2)), clipped to the frame. An empty image when
+// nothing of it lies in the frame. Throws std::bad_alloc only.
+ImageCrop crop_square(const ImageView& frame, double u, double v, double half_px);
+
 }  // namespace cellalign

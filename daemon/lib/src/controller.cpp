@@ -15,6 +15,7 @@
 #include "cellalign/daemon/report.hpp"
 #include "cellalign/daemon/files.hpp"
 #include "cellalign/detection.hpp"
+#include "cellalign/detection_json.hpp"
 #include "cellalign/hole_correction.hpp"
 #include "cellalign/pose_log.hpp"
 #include "cellalign/session.hpp"
@@ -485,6 +486,8 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
                  {"frame_id", frame.frame.frame_id},
                  {"camera_timestamp_ns", frame.frame.camera_timestamp_ns}};
   if (!d.note.empty()) c.detection["note"] = d.note;
+  c.detection["edges"] = detection_edges_to_json(d.edges);
+  queue_report_crop(serial, name, frame.frame.image, d, c.detection);
 
   // 6. Session and machine on disk before the PLC sees the acknowledgement.
   JobMachine next = machine_snapshot();
@@ -500,6 +503,30 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
                 d.centre_px.y(), d.quality, d.sigma_px, machine_.captures().size(), machine_.points_covered());
   detail = line;
   return ResultCode::ok;
+}
+
+// The report's crop of this capture, cut now while the frame is in memory (a copy of a few
+// hundred kB) and written on the report thread, so the report never decodes whole frames again
+// and the CAPTURE's acknowledgement does not wait for it. The capture's detection names the file
+// and where it lies in the frame; until the file exists (or when it never does: a stop, a full
+// disk) the report reads the frame instead.
+void CellController::queue_report_crop(std::uint32_t serial, const std::string& name, const GreyImage& frame, const Detection& d,
+                                       nlohmann::json& detection) noexcept {
+  try {
+    if (d.edges.empty()) return;
+    ImageCrop crop = crop_square(frame.view(), d.centre_px.x(), d.centre_px.y(), target_crop_half_px(d.edges.front().semi_major));
+    if (crop.image.pixels.empty()) return;
+    const std::string file = "crops/" + name + ".png";
+    detection["crop"] = {{"file", file}, {"origin_px", {crop.x0, crop.y0}}};
+    JobStore* store = &store_;
+    report_thread_->post([store, serial, file, crop = std::move(crop)] {
+      const StoreResult r = store->write_crop_png(serial, file, crop.image);
+      if (!r.ok()) spdlog::warn("report crop not written (the report reads the frame instead): {}", r.error);
+    });
+  } catch (const std::exception& e) {
+    detection.erase("crop");
+    spdlog::warn("report crop not taken: {}", e.what());
+  }
 }
 
 ResultCode CellController::do_solve(const Pending&, std::string& detail) {

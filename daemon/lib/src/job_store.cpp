@@ -103,7 +103,7 @@ std::uint32_t JobStore::next_serial() const noexcept {
 StoreResult JobStore::create_job(std::uint32_t serial) noexcept {
   try {
     const fs::path dir = job_directory(serial);
-    for (const fs::path& p : {dir, dir / "frames", dir / "poses"})
+    for (const fs::path& p : {dir, dir / "frames", dir / "poses", dir / "crops"})
       if (StoreResult r = make_dir(p); !r.ok()) return r;
     return {};
   } catch (const std::exception& e) {
@@ -117,6 +117,17 @@ StoreResult JobStore::write_frame_png(std::uint32_t serial, const std::string& r
     const std::vector<std::uint8_t> png = files::encode_grey_png(image, 1);
     return {files::try_write_file_atomic(job_directory(serial) / relative,
                                          std::string_view(reinterpret_cast<const char*>(png.data()), png.size()))};
+  } catch (const std::exception& e) {
+    return {relative + ": " + e.what()};
+  }
+}
+
+StoreResult JobStore::write_crop_png(std::uint32_t serial, const std::string& relative, const GreyImage& image) noexcept {
+  try {
+    const fs::path p = job_directory(serial) / relative;
+    if (StoreResult r = make_dir(p.parent_path()); !r.ok()) return r;
+    const std::vector<std::uint8_t> png = files::encode_grey_png(image, 6);
+    return {files::try_write_file_atomic(p, std::string_view(reinterpret_cast<const char*>(png.data()), png.size()))};
   } catch (const std::exception& e) {
     return {relative + ": " + e.what()};
   }

@@ -208,7 +208,7 @@ cv::Mat to_grey8(const GreyImage& image) {
 std::string encode_data_uri(const cv::Mat& bgr, std::size_t& bytes) {
   std::vector<std::uint8_t> png, jpg;
   try {
-    cv::imencode(".png", bgr, png, {cv::IMWRITE_PNG_COMPRESSION, 9});
+    cv::imencode(".png", bgr, png, {cv::IMWRITE_PNG_COMPRESSION, 3});
     cv::imencode(".jpg", bgr, jpg, {cv::IMWRITE_JPEG_QUALITY, 88});
   } catch (const cv::Exception&) {
     return {};
@@ -218,6 +218,24 @@ std::string encode_data_uri(const cv::Mat& bgr, std::size_t& bytes) {
   if (data.empty()) return {};
   bytes += data.size();
   return std::string(use_jpg ? "data:image/jpeg;base64," : "data:image/png;base64,") + base64(data);
+}
+
+// The crop a capture recorded ("crop": {"file", "origin_px"} in its detection), when its file
+// exists inside the job directory.
+struct RecordedCrop {
+  fs::path file;
+  int x0 = 0, y0 = 0;
+};
+std::optional<RecordedCrop> recorded_crop(const fs::path& job, const json& detection) {
+  const json& crop = member(detection, "crop");
+  const json& origin = member(crop, "origin_px");
+  if (!origin.is_array() || origin.size() != 2 || !origin[0].is_number_integer() || !origin[1].is_number_integer()) return std::nullopt;
+  const std::optional<fs::path> file = inside_job(job, text(crop, "file"));
+  std::error_code ec;
+  if (!file || !fs::is_regular_file(*file, ec)) return std::nullopt;
+  const std::int64_t x0 = origin[0].get<std::int64_t>(), y0 = origin[1].get<std::int64_t>();
+  if (x0 < 0 || y0 < 0 || x0 > 1'000'000 || y0 > 1'000'000) return std::nullopt;
+  return RecordedCrop{*file, static_cast<int>(x0), static_cast<int>(y0)};
 }
 
 struct CropGeometry {
@@ -239,7 +257,8 @@ void draw_cross(cv::Mat& img, const cv::Point2d& c, double r, const cv::Scalar& 
 }
 
 struct CropInput {
-  const GreyImage* image = nullptr;
+  const GreyImage* image = nullptr;  // the whole frame, or the capture's crop of it
+  int origin_x = 0, origin_y = 0;    // the frame pixel of the image's pixel (0, 0)
   Eigen::Vector2d detected = Eigen::Vector2d::Zero();
   std::optional<Eigen::Vector2d> reprojected;
   std::vector<EllipsePx> edges;
@@ -255,8 +274,10 @@ cv::Mat draw_crop(const CropInput& in) {
   const int y0 = static_cast<int>(std::lround(in.detected.y() - side / 2.0));
   cv::Mat canvas(side, side, CV_8UC1, cv::Scalar(40));
   const cv::Rect want(x0, y0, side, side);
-  const cv::Rect have = want & cv::Rect(0, 0, grey.cols, grey.rows);
-  if (have.area() > 0) grey(have).copyTo(canvas(cv::Rect(have.x - x0, have.y - y0, have.width, have.height)));
+  const cv::Rect have = want & cv::Rect(in.origin_x, in.origin_y, grey.cols, grey.rows);
+  if (have.area() > 0)
+    grey(cv::Rect(have.x - in.origin_x, have.y - in.origin_y, have.width, have.height))
+        .copyTo(canvas(cv::Rect(have.x - x0, have.y - y0, have.width, have.height)));
   cv::Mat scaled;
   const double s = static_cast<double>(in.tile_px) / side;
   cv::resize(canvas, scaled, cv::Size(in.tile_px, in.tile_px), 0, 0, s < 1 ? cv::INTER_AREA : cv::INTER_LINEAR);
@@ -290,7 +311,7 @@ cv::Mat draw_crop(const CropInput& in) {
   const int patch_px = static_cast<int>(std::ceil(std::clamp(2.6 * residual + 6.0, 10.0, 80.0)));  // image px in the inset
   const double zoom = static_cast<double>(inset) / patch_px;
   cv::Mat patch;
-  const cv::Point2f centre(static_cast<float>(in.detected.x()), static_cast<float>(in.detected.y()));
+  const cv::Point2f centre(static_cast<float>(in.detected.x() - in.origin_x), static_cast<float>(in.detected.y() - in.origin_y));
   cv::getRectSubPix(grey, cv::Size(patch_px, patch_px), centre, patch);
   cv::Mat big, big_bgr;
   cv::resize(patch, big, cv::Size(inset, inset), 0, 0, cv::INTER_CUBIC);
@@ -703,15 +724,30 @@ AlignmentReport make_alignment_report(const fs::path& job, const ReportOptions& 
       t.image_note = frame_rel.empty() ? "no frame recorded" : "frame path outside the job directory: " + frame_rel;
     } else {
       try {
-        const GreyImage image = files::read_grey_image(*frame);
+        // The crop the daemon cut at capture time when it is there (small), else the frame.
+        std::optional<RecordedCrop> recorded = recorded_crop(job, o.detection);
+        GreyImage image;
+        if (recorded) {
+          try {
+            image = files::read_grey_image(recorded->file);
+          } catch (const std::exception&) {
+            recorded.reset();  // a damaged crop: the frame has it all
+          }
+        }
+        if (!recorded) image = files::read_grey_image(*frame);
+        else ++report.crops_at_capture;
         CropInput in;
         in.image = &image;
+        if (recorded) {
+          in.origin_x = recorded->x0;
+          in.origin_y = recorded->y0;
+        }
         in.detected = *o.pixel;
         in.camera = &session.camera;
         in.tile_px = tile_px;
         in.reprojected = t.reprojected;
         in.edges = edges_from_detection(o.detection);
-        if (in.edges.empty() && options.redetect_edges) {
+        if (in.edges.empty() && options.redetect_edges && !recorded) {
           DetectionOptions d = detect_options;
           d.camera = session.camera;
           d.expected_px = *o.pixel;

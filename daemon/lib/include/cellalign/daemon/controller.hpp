@@ -120,6 +120,8 @@ class CellController {
   ResultCode do_new_job(const Pending& p, std::string& detail);
   ResultCode do_capture(const Pending& p, std::string& detail);
   ResultCode do_solve(const Pending& p, std::string& detail);
+  void queue_report_crop(std::uint32_t serial, const std::string& name, const GreyImage& frame, const Detection& d,
+                         nlohmann::json& detection) noexcept;
   ResultCode do_abort(const Pending& p, std::string& detail);
   std::string persist(const JobMachine& m, std::uint32_t serial);
   std::string write_session(const JobMachine& m, std::uint32_t serial);

@@ -52,6 +52,9 @@ class JobStore {
   StoreResult create_job(std::uint32_t serial) noexcept;
   // `relative` is a path inside the job directory, e.g. "frames/capture_003.png".
   StoreResult write_frame_png(std::uint32_t serial, const std::string& relative, const GreyImage& image) noexcept;
+  // A crop for the report (crops/...): compressed harder than a frame (it is small and nobody
+  // waits for it), its folder made when a job restored from an older version lacks it.
+  StoreResult write_crop_png(std::uint32_t serial, const std::string& relative, const GreyImage& image) noexcept;
   StoreResult write_text(std::uint32_t serial, const std::string& relative, std::string_view text) noexcept;
   StoreResult append_event(std::uint32_t serial, const nlohmann::json& event) noexcept;
   // Writes job.json in the job directory (serial != 0) and machine.json in the state directory.

@@ -43,6 +43,7 @@ struct AlignmentReport {
   std::string verdict;            // OK | WARN | FAIL | NONE (no solution)
   std::size_t tiles = 0;          // one per capture (accepted and refused)
   std::size_t crops = 0;          // tiles with an embedded image
+  std::size_t crops_at_capture = 0;  // of them, drawn from the crop cut at capture (no frame decoded)
   std::size_t used = 0, rejected = 0, refused_captures = 0;
   std::size_t image_bytes = 0;    // embedded image bytes (before base64)
   std::vector<std::string> warnings;  // missing frames, unreadable optional files, ...
