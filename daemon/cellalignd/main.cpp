@@ -15,6 +15,7 @@
 #include <ctime>
 #include <iostream>
 #include <memory>
+#include <mutex>
 #include <string>
 #include <thread>
 
@@ -96,7 +97,10 @@ class Service {
     const PoseLinkStatus ps = links_.pose_source->status();
     spdlog::info("robot pose link: {}{}", ps.description, ps.realtime ? " (SCHED_FIFO, memory locked)" : " (not real-time)");
     worker_ = std::thread([this] { controller_->run_worker(); });
-    controller_->set_on_change([this] { changed_.store(true, std::memory_order_release); });
+    // A change is published at once by the thread that made it (the PLC server's for a command
+    // answered at once, the worker's for an operation's end), not at the main loop's next turn
+    // (up to 20 ms later): a PLC polling every few ms sees its answer on its next read.
+    controller_->set_on_change([this] { publish(); });
     if (!links_.plc->start([this](const PlcCommand& c) { controller_->submit(c); })) {
       spdlog::error("PLC server cannot start: {}", links_.plc->status().last_error);
       return false;
@@ -119,14 +123,17 @@ class Service {
     if (links_.camera) links_.camera->close();
   }
 
+  // Any thread. The mutex keeps the snapshots in order (a newer one never overwritten by an
+  // older one); it is held for the snapshot and the copy into the server, never across I/O.
   void publish() noexcept {
+    std::lock_guard lock(publish_mutex_);
     changed_.store(false, std::memory_order_relaxed);
-    links_.plc->publish(controller_->registers(heartbeat_));
+    links_.plc->publish(controller_->registers(heartbeat_.load(std::memory_order_relaxed)));
   }
 
   void tick(HostTimeNs now) noexcept {
     if (now - last_heartbeat_ns_ >= 100'000'000) {
-      ++heartbeat_;
+      heartbeat_.fetch_add(1, std::memory_order_relaxed);
       last_heartbeat_ns_ = now;
       changed_.store(true, std::memory_order_relaxed);
     }
@@ -200,7 +207,8 @@ class Service {
   std::unique_ptr<CellController> controller_;
   std::thread worker_;
   std::atomic<bool> changed_{true};
-  std::uint16_t heartbeat_ = 0;
+  std::atomic<std::uint16_t> heartbeat_{0};
+  std::mutex publish_mutex_;
   HostTimeNs last_heartbeat_ns_ = 0, last_publish_ns_ = 0;
   struct Guard {
     std::uint64_t last = 0;

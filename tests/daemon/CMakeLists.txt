@@ -67,21 +67,32 @@ if(TARGET cellalignd AND TARGET cellalign-fake-camera AND TARGET cellalign-robot
       RESOURCE_LOCK gige_loopback_3956)
   endforeach()
 
-  # CAPTURE request -> acknowledgement and SOLVE request -> result (a table; not a ctest).
+  # The timing benches: each prints its table and exits 1 on a missed bar. Label timing: .ci/test
+  # runs them alone, after the rest, one at a time (their bars are latency bars).
+  #   bench_plc_job   CAPTURE -> acknowledgement and robot release, SOLVE, NEW_JOB after SOLVE,
+  #                   the report of 48 captures;
+  #   bench_plc_poll  16 polling clients and one answered BUSY while the worker fsyncs frames.
   add_executable(bench_plc_job ${CMAKE_CURRENT_SOURCE_DIR}/bench_plc_job.cpp)
   target_link_libraries(bench_plc_job PRIVATE cellalign_e2e_harness cellalign_warnings)
   add_dependencies(bench_plc_job ${E2E_TOOLS})
+  add_test(NAME bench_plc_job_48 COMMAND bench_plc_job --captures 48 --solves 5)
+  add_executable(bench_plc_poll ${CMAKE_CURRENT_SOURCE_DIR}/bench_plc_poll.cpp)
+  target_link_libraries(bench_plc_poll PRIVATE cellalign_e2e_harness cellalign_warnings)
+  add_dependencies(bench_plc_poll ${E2E_TOOLS})
+  add_test(NAME bench_plc_poll_24 COMMAND bench_plc_poll --captures 24)
+  set_tests_properties(bench_plc_job_48 bench_plc_poll_24 PROPERTIES TIMEOUT 600 LABELS "timing;e2e" RUN_SERIAL TRUE
+    RESOURCE_LOCK gige_loopback_3956)
 
   # The soak: job loop, 16 state-block clients at 50 Hz, RSI at 250 Hz, resources watched
   # (tests/daemon/soak_cell.cpp says what is measured and bounded). Three minutes, at the
-  # contract's bounds (RSI unanswered <= 0.1 %, heartbeat gap <= 200 ms). Label soak: .ci/test
-  # runs it alone after the rest (`ctest -L soak`) and prints its table; a longer run is
+  # contract's bounds (RSI unanswered <= 0.1 %, heartbeat gap <= 200 ms). Labels soak and timing:
+  # .ci/test runs it alone after the rest (`ctest -L timing`) and prints its table; a longer run is
   # `build/tests/daemon/soak_cell --seconds 3600`.
   add_executable(soak_cell ${CMAKE_CURRENT_SOURCE_DIR}/soak_cell.cpp)
   target_link_libraries(soak_cell PRIVATE cellalign_e2e_harness cellalign_warnings)
   add_dependencies(soak_cell ${E2E_TOOLS})
   add_test(NAME soak_cell_3min COMMAND soak_cell --seconds 180 --max-rsi-unanswered-pct 0.1 --max-heartbeat-gap-ms 200)
-  set_tests_properties(soak_cell_3min PROPERTIES TIMEOUT 900 LABELS "soak;e2e" RUN_SERIAL TRUE
+  set_tests_properties(soak_cell_3min PROPERTIES TIMEOUT 900 LABELS "soak;timing;e2e" RUN_SERIAL TRUE
     RESOURCE_LOCK gige_loopback_3956)
 endif()
 # --- end of e2e tests ---
