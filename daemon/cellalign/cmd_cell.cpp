@@ -498,7 +498,8 @@ int run_cell(const CellArgs& a) {
                        {"point_error_max_mm", worst_mm},
                        {"job_seconds", job_s},
                        {"camera_link_retries", {{"captures", retries.captures}, {"retriggers", retries.retriggers},
-                                                {"stream_rebuilds", retries.stream_rebuilds}}},
+                                                {"stream_rebuilds", retries.stream_rebuilds},
+                                                {"resent_packets", retries.resent_packets}}},
                        {"directory", dir.string()},
                        {"job_directory", job_dir.string()}};
   if (a.json_output) {
@@ -514,9 +515,10 @@ int run_cell(const CellArgs& a) {
     std::printf("error: translation %.3f mm, rotation %.4f deg; at the locating points RMS %.3f mm, max %.3f mm "
                 "(predicted 3-sigma %.3f mm)\n",
                 dt, dr, rms_mm, worst_mm, f(34));
-    std::printf("camera link: %llu captures, %llu re-triggers, %llu stream rebuilds (hidden retries; 0 expected)\n",
+    std::printf("camera link: %llu captures, %llu re-triggers, %llu stream rebuilds, %llu resent packets (hidden retries; 0 "
+                "expected)\n",
                 static_cast<unsigned long long>(retries.captures), static_cast<unsigned long long>(retries.retriggers),
-                static_cast<unsigned long long>(retries.stream_rebuilds));
+                static_cast<unsigned long long>(retries.stream_rebuilds), static_cast<unsigned long long>(retries.resent_packets));
     std::printf("job %.1f s through the registers, %.1f s in all\n", job_s,
                 std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
     std::printf("job directory: %s  (cellalign replay / cellalign report take it)\n",

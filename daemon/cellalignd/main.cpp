@@ -117,6 +117,7 @@ class Service {
     if (controller_) controller_->stop();
     if (worker_.joinable()) worker_.join();
     if (links_.pose_source) {
+      log_pose_link_totals("at stop");
       links_.pose_source->stop();
       links_.pose_source->close();
     }
@@ -131,7 +132,20 @@ class Service {
     links_.plc->publish(controller_->registers(heartbeat_.load(std::memory_order_relaxed)));
   }
 
+  // The daemon's own view of the robot link, beside what the controller counts: answers late or
+  // not sent (its receive thread's fault, or the machine's), IPOC gaps (cycles that never
+  // arrived: the controller's side or the network). Every 60 s and at stop.
+  void log_pose_link_totals(const char* when) noexcept {
+    const PoseLinkStatus s = links_.pose_source->status();
+    spdlog::info("pose link totals {}: {} datagrams, {} answered late or not at all, {} sequence gaps, {} malformed", when,
+                 s.packets, s.late_answers, s.sequence_gaps, s.malformed);
+  }
+
   void tick(HostTimeNs now) noexcept {
+    if (now - last_pose_totals_ns_ >= 60'000'000'000) {
+      if (last_pose_totals_ns_ != 0) log_pose_link_totals("(every 60 s)");
+      last_pose_totals_ns_ = now;
+    }
     if (now - last_heartbeat_ns_ >= 100'000'000) {
       heartbeat_.fetch_add(1, std::memory_order_relaxed);
       last_heartbeat_ns_ = now;
@@ -209,7 +223,7 @@ class Service {
   std::atomic<bool> changed_{true};
   std::atomic<std::uint16_t> heartbeat_{0};
   std::mutex publish_mutex_;
-  HostTimeNs last_heartbeat_ns_ = 0, last_publish_ns_ = 0;
+  HostTimeNs last_heartbeat_ns_ = 0, last_publish_ns_ = 0, last_pose_totals_ns_ = 0;
   struct Guard {
     std::uint64_t last = 0;
     HostTimeNs changed_ns = 0;

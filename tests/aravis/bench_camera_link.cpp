@@ -139,6 +139,8 @@ int main(int argc, char** argv) {
   std::printf("%-34s %12llu %10s\n", "re-triggers (hidden retries)", static_cast<unsigned long long>(st.retriggers - before.retriggers), "0");
   std::printf("%-34s %12llu %10s\n", "stream rebuilds (hidden retries)",
               static_cast<unsigned long long>(st.stream_rebuilds - before.stream_rebuilds), "0");
+  std::printf("%-34s %12llu %10s\n", "resent packets (hidden retries)",
+              static_cast<unsigned long long>(st.resent_packets - before.resent_packets), "0");
   std::printf("%-34s %12d %10s\n", "load threads (full-frame blur + Canny)", load_threads, "");
   std::printf("%-34s %12.1f %10s\n", "load rounds per second", static_cast<double>(load_rounds.load()) / seconds_total, "");
   std::printf("%-34s %12s\n", "link state at end", cellalign::to_string(st.state));
@@ -146,7 +148,8 @@ int main(int argc, char** argv) {
   std::printf("camera: %s\n", st.description.c_str());
   cam.close();
   const bool pass = fps >= 10.0 && incomplete == 0 && timeouts == 0 && other == 0 && mismatched == 0 &&
-                    st.retriggers == before.retriggers && st.stream_rebuilds == before.stream_rebuilds;
+                    st.retriggers == before.retriggers && st.stream_rebuilds == before.stream_rebuilds &&
+                    st.resent_packets == before.resent_packets;
   std::printf("%s\n", pass ? "PASS" : "FAIL");
   return pass ? 0 : 1;
 }

@@ -135,15 +135,29 @@ int main(int argc, char** argv) {
       if (code != 0) std::fprintf(stderr, "SOLVE %d: %s\n", k, to_string(static_cast<ResultCode>(code)));
       solve_ms.push_back(ms);
     }
+    const auto last_solve_at = std::filesystem::file_time_type::clock::now();
     const std::filesystem::path solved = cellalign::daemon::newest_job_directory(cell.state_directory());
     // NEW_JOB right after the last SOLVE, as an outside PLC sends it.
     const double new_job_ms = timed(plc, PlcCommandCode::new_job, 0, code);
     if (code != 0) std::fprintf(stderr, "NEW_JOB after SOLVE: %s\n", to_string(static_cast<ResultCode>(code)));
     // The daemon's own report of the last SOLVE first (its report thread wrote the crops before
-    // it), then the report again here, timed.
+    // it): report.html newer than that SOLVE's acknowledgement and unchanged for 1.5 s (the
+    // reports of the earlier SOLVEs are queued before it), then the report again here, timed,
+    // with the daemon's report thread idle.
     const auto report_deadline = Clock::now() + 120s;
-    while (!std::filesystem::exists(solved / "report.html") && Clock::now() < report_deadline) std::this_thread::sleep_for(50ms);
-    const bool daemon_report = std::filesystem::exists(solved / "report.html");
+    bool daemon_report = false;
+    std::filesystem::file_time_type seen{};
+    auto seen_since = Clock::now();
+    while (!daemon_report && Clock::now() < report_deadline) {
+      std::error_code ec;
+      const auto t = std::filesystem::last_write_time(solved / "report.html", ec);
+      if (!ec && t != seen) {
+        seen = t;
+        seen_since = Clock::now();
+      }
+      daemon_report = !ec && seen > last_solve_at && Clock::now() - seen_since >= 1500ms;
+      std::this_thread::sleep_for(50ms);
+    }
     std::vector<double> report_ms;
     std::size_t crops_at_capture = 0, crops = 0;
     for (int k = 0; k < 3; ++k) {
@@ -167,9 +181,9 @@ int main(int argc, char** argv) {
     row("NEW_JOB right after SOLVE (ms)", {new_job_ms});
     row("report of the job (ms)", report_ms);
     const CaptureRetryTotals retries = cellalign::daemon::read_capture_retries(solved);
-    std::printf("\ncamera link: %llu re-triggers, %llu stream rebuilds in %llu captures\n",
+    std::printf("\ncamera link: %llu re-triggers, %llu stream rebuilds, %llu resent packets in %llu captures\n",
                 static_cast<unsigned long long>(retries.retriggers), static_cast<unsigned long long>(retries.stream_rebuilds),
-                static_cast<unsigned long long>(retries.captures));
+                static_cast<unsigned long long>(retries.resent_packets), static_cast<unsigned long long>(retries.captures));
     std::printf("config: stillness window 200 ms, pose log 50 ms after the frame (waited for), frame timeout 3000 ms\n");
     bool ok = refused == 0;
     const double capture_p95 = capture_ms.empty() ? 1e9 : percentile(capture_ms, 0.95);
@@ -181,10 +195,10 @@ int main(int argc, char** argv) {
     const bool report_ok = daemon_report && report_max <= 1000 && crops_at_capture == static_cast<std::size_t>(captures - refused);
     std::printf("bar: report of %d captures <= 1000 ms in each of 3 runs, every crop cut at capture: %s\n", captures - refused,
                 report_ok ? "met" : "MISSED");
-    std::printf("bar: no hidden camera retry: %s\n", retries.retriggers + retries.stream_rebuilds == 0 ? "met" : "MISSED");
+    std::printf("bar: no hidden camera retry: %s\n", retries.hidden() == 0 ? "met" : "MISSED");
     std::printf("robot released (register 13) seen before the acknowledgement in %zu of %zu captures\n", released_ms.size(),
                 capture_ms.size());
-    ok = ok && report_ok && released_ms.size() == capture_ms.size() && capture_p95 <= 300 && new_job_ms <= 500 && retries.retriggers + retries.stream_rebuilds == 0;
+    ok = ok && report_ok && released_ms.size() == capture_ms.size() && capture_p95 <= 300 && new_job_ms <= 500 && retries.hidden() == 0;
     return ok ? 0 : 1;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "bench_plc_job: %s\n", e.what());

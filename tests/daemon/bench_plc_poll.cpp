@@ -10,14 +10,20 @@
 //   - a disk load (--disk-load-mb every 200 ms, default 32; 0 = none) dirties the page cache of
 //     the state directory's file system and fdatasyncs it, so the worker's fsyncs wait behind
 //     other writes, as on a busy industrial PC.
+// The clients run at SCHED_FIFO 50 when the machine allows it, as a PLC's cycle is real-time:
+// on this 2-core machine their own wake-ups would otherwise be measured with the server.
 // Printed: the latency of each kind, over the whole run and only while a CAPTURE was in flight
 // (the worker persisting), median, p99, p99.9, max. Bar (exit 1 when missed): p99 <= 5 ms for
 // the polls and for the BUSY answers, both while a CAPTURE is in flight and overall; every main
-// CAPTURE accepted; at least 100 BUSY answers measured.
+// CAPTURE accepted; at least 100 BUSY answers measured; no command left unanswered for 1 s; at
+// most 2 % of the commands overtaken (their answer replaced by the CAPTURE's before it was read,
+// so not measured); the disk load ran.
 //
 //   bench_plc_poll [--captures N (24)] [--period-ms P (10)] [--disk-load-mb M (32)]
 //                  [--camera-address 127.0.0.41]
 #include <fcntl.h>
+#include <pthread.h>
+#include <sched.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -62,6 +68,13 @@ struct Samples {
 void row(const char* what, const std::vector<double>& v) {
   std::printf("| %-44s | %7zu | %7.2f | %7.2f | %7.2f | %7.2f |\n", what, v.size(), percentile(v, 0.5), percentile(v, 0.99),
               percentile(v, 0.999), v.empty() ? 0.0 : *std::max_element(v.begin(), v.end()));
+}
+
+// SCHED_FIFO 50 for the calling client thread; false when refused (then it runs as it is).
+bool client_realtime() {
+  sched_param p{};
+  p.sched_priority = 50;
+  return pthread_setschedparam(pthread_self(), SCHED_FIFO, &p) == 0;
 }
 
 // Dirties `mb` MB in `dir` and fdatasyncs it, over and over, until `stop`. Returns the rounds.
@@ -109,13 +122,14 @@ int main(int argc, char** argv) {
     if (plc.run(PlcCommandCode::new_job, 0, 1).code() != 0) throw std::runtime_error("NEW_JOB refused");
 
     std::atomic<bool> stop{false}, capturing{false};
-    std::atomic<int> client_errors{0};
+    std::atomic<int> client_errors{0}, clients_realtime{0}, unanswered{0};
     Samples polls, busy_answers;
     std::atomic<int> unknown_point{0}, overtaken{0};
     std::vector<std::thread> threads;
     for (int k = 0; k < 16; ++k)
       threads.emplace_back([&] {
         try {
+          if (client_realtime()) clients_realtime.fetch_add(1);
           PlcClient poller(cell.plc_port());
           auto next = Clock::now();
           while (!stop.load()) {
@@ -135,6 +149,7 @@ int main(int argc, char** argv) {
       // The client that commands while the worker runs. Its request ids start far from the main
       // PLC's, and each command block goes in one write, so the two never mix.
       try {
+        if (client_realtime()) clients_realtime.fetch_add(1);
         PlcClient busy(cell.plc_port());
         std::uint16_t id = 30000;
         while (!stop.load()) {
@@ -156,8 +171,12 @@ int main(int argc, char** argv) {
               break;
             }
             // The worker finished and acknowledged the CAPTURE over our answer: not measured.
-            if (s.ack() != before.ack() || Clock::now() - t0 > 1s) {
+            if (s.ack() != before.ack()) {
               overtaken.fetch_add(1);
+              break;
+            }
+            if (Clock::now() - t0 > 1s) {
+              unanswered.fetch_add(1);
               break;
             }
             std::this_thread::sleep_for(std::chrono::microseconds(200));
@@ -227,14 +246,19 @@ int main(int argc, char** argv) {
     row("command -> BUSY acknowledged, CAPTURE in flight", busy_answers.in_capture);
     row("CAPTURE -> done (main PLC)", capture_ms);
     std::printf("\nother answers of the commanding client: %d UNKNOWN_POINT (the worker had just finished), %d overtaken by the "
-                "CAPTURE's acknowledgement (not measured); client errors: %d\n",
-                unknown_point.load(), overtaken.load(), client_errors.load());
+                "CAPTURE's acknowledgement (not measured), %d unanswered for 1 s; client errors: %d; clients at SCHED_FIFO 50: "
+                "%d of 17\n",
+                unknown_point.load(), overtaken.load(), unanswered.load(), client_errors.load(), clients_realtime.load());
     const double p_polls = std::max(percentile(polls.all, 0.99), percentile(polls.in_capture, 0.99));
     const double p_busy = std::max(percentile(busy_answers.all, 0.99), percentile(busy_answers.in_capture, 0.99));
-    const bool enough = busy_answers.in_capture.size() >= 100 && !polls.in_capture.empty();
+    const std::size_t commands = busy_answers.all.size() + static_cast<std::size_t>(unknown_point.load() + overtaken.load());
+    const bool enough = busy_answers.in_capture.size() >= 100 && !polls.in_capture.empty() && unanswered.load() == 0 &&
+                        static_cast<double>(overtaken.load()) <= 0.02 * static_cast<double>(commands) &&
+                        (disk_mb == 0 || disk_rounds > 0);
     std::printf("bar: state block reads p99 %.2f ms <= 5 ms: %s\n", p_polls, p_polls <= 5 ? "met" : "MISSED");
     std::printf("bar: BUSY answers p99 %.2f ms <= 5 ms: %s\n", p_busy, p_busy <= 5 ? "met" : "MISSED");
-    std::printf("bar: every CAPTURE accepted, >= 100 BUSY answers while a CAPTURE was in flight, no client error: %s\n",
+    std::printf("bar: every CAPTURE accepted, >= 100 BUSY answers while a CAPTURE was in flight, none unanswered, <= 2 %% "
+                "overtaken, the disk load ran, no client error: %s\n",
                 refused == 0 && enough && client_errors.load() == 0 ? "met" : "MISSED");
     return p_polls <= 5 && p_busy <= 5 && refused == 0 && enough && client_errors.load() == 0 ? 0 : 1;
   } catch (const std::exception& e) {

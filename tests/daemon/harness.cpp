@@ -420,6 +420,7 @@ void kill_and_reap(cli::ChildProcess& child, const std::string& what) {
 }  // namespace
 
 void OwnCell::kill_daemon() { kill_and_reap(daemon_, "cellalignd"); }
+void OwnCell::stop_daemon() { daemon_.terminate(); }
 
 void OwnCell::wait_daemon_up(std::chrono::milliseconds timeout) {
   const auto deadline = Clock::now() + timeout;
@@ -553,6 +554,7 @@ CaptureRetryTotals capture_retries(const std::filesystem::path& jobs_directory) 
     t.captures += j.captures;
     t.retriggers += j.retriggers;
     t.stream_rebuilds += j.stream_rebuilds;
+    t.resent_packets += j.resent_packets;
   }
   return t;
 }

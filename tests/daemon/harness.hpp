@@ -183,6 +183,8 @@ class OwnCell {
   void camera_fault(const std::string& fault);
 
   void kill_daemon();     // SIGKILL, reaped
+  void stop_daemon();     // SIGTERM (as systemd stops it), reaped
+  const std::filesystem::path daemon_log() const { return dir_ / "cellalignd.log"; }
   void start_daemon();    // on the same config and state directory; waits until up
   bool daemon_running();
   pid_t daemon_pid() const { return daemon_.pid(); }

@@ -1,7 +1,9 @@
 // soak_cell: the daemon under a cell's steady load for a bounded time, with its resources watched.
 //
 //   - the robot simulator sends RSI every 4 ms (250 Hz) in answer mode and counts, as the
-//     controller does, every cycle whose answer came late or not at all;
+//     controller does, every cycle whose answer came late or not at all; beside it the daemon's
+//     own view (its totals logged at stop: answers it sent late or not at all, IPOC gaps), so a
+//     late cycle is told apart as the daemon's or the simulator's/machine's;
 //   - N Modbus clients (default 16, each its own connection) read the 40-register state block at
 //     50 Hz each, timer-driven; each times its requests and watches the heartbeat register;
 //   - one more client is the PLC: a job loop (NEW_JOB, a CAPTURE of every observation of the
@@ -225,6 +227,7 @@ int main(int argc, char** argv) {
       retries.captures += r.captures;
       retries.retriggers += r.retriggers;
       retries.stream_rebuilds += r.stream_rebuilds;
+      retries.resent_packets += r.resent_packets;
       per_job.push_back(resources_of(daemon));
       if (jobs == 1) after_warmup = per_job.back();
     } while (SteadyClock::now() < deadline);
@@ -232,6 +235,21 @@ int main(int argc, char** argv) {
     stop = true;
     for (auto& t : threads) t.join();
     const json robot_after = cell.robot_statistics();
+    // The daemon's own view of the same cycles: its totals, logged when it stops (SIGTERM, as
+    // systemd stops it). Late answers it counts are its receive thread's (or the machine's);
+    // sequence gaps are cycles that never reached it.
+    cell.stop_daemon();
+    unsigned long long d_packets = 0, d_late = 0, d_gaps = 0, d_malformed = 0;
+    bool daemon_view = false;
+    {
+      std::ifstream in(cell.daemon_log());
+      const std::string key = "pose link totals at stop: ";
+      for (std::string l; std::getline(in, l);)
+        if (const std::size_t at = l.find(key); at != std::string::npos)
+          daemon_view = std::sscanf(l.c_str() + at + key.size(),
+                                    "%llu datagrams, %llu answered late or not at all, %llu sequence gaps, %llu malformed",
+                                    &d_packets, &d_late, &d_gaps, &d_malformed) == 4;
+    }
     const double elapsed_s = std::chrono::duration<double>(SteadyClock::now() - t_start).count();
 
     std::vector<double> all;
@@ -268,7 +286,12 @@ int main(int argc, char** argv) {
     line("RSI cycles sent by the controller", std::to_string(rsi_sent));
     line("RSI cycles unanswered in time (timeouts)", std::to_string(rsi_timeouts));
     line("  of which answered late", std::to_string(rsi_late));
-    line("camera re-triggers / stream rebuilds", std::to_string(retries.retriggers) + " / " + std::to_string(retries.stream_rebuilds));
+    line("daemon: RSI datagrams received (whole run)", daemon_view ? std::to_string(d_packets) : "not logged");
+    line("daemon: answered late or not (whole run)", daemon_view ? std::to_string(d_late) : "not logged");
+    line("daemon: IPOC gaps, cycles never received", daemon_view ? std::to_string(d_gaps) : "not logged");
+    line("camera retriggers / rebuilds / resent pkts", std::to_string(retries.retriggers) + " / " +
+                                                          std::to_string(retries.stream_rebuilds) + " / " +
+                                                          std::to_string(retries.resent_packets));
     line("Modbus state reads", std::to_string(all.size()));
     line("Modbus errors", std::to_string(modbus_errors));
     line("Modbus response p50 (ms)", num(percentile(all, 0.50), 3));
@@ -289,9 +312,10 @@ int main(int argc, char** argv) {
 
     std::vector<std::string> broken;
     if (jobs_failed > 0 || captures_refused > 0) broken.push_back("jobs: " + first_failure);
-    if (retries.retriggers + retries.stream_rebuilds > 0)
+    if (retries.hidden() > 0)
       broken.push_back("camera link: " + std::to_string(retries.retriggers) + " re-triggers, " + std::to_string(retries.stream_rebuilds) +
-                       " stream rebuilds in " + std::to_string(retries.captures) + " captures");
+                       " stream rebuilds, " + std::to_string(retries.resent_packets) + " resent packets in " +
+                       std::to_string(retries.captures) + " captures");
     if (modbus_errors > 0) broken.push_back("Modbus: " + std::to_string(modbus_errors) + " failed reads, first: " + modbus_first_error);
     if (heartbeat_gap > args.max_heartbeat_gap_ms) broken.push_back("heartbeat unchanged for " + num(heartbeat_gap, 0) + " ms");
     // A late answer is also a timeout of its cycle (the controller moved on without it).

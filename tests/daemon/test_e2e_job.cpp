@@ -103,12 +103,13 @@ TEST(E2eJob, LibmodbusClientRunsWholeJobAgainstCellCommand) {
 
   // No capture needed a hidden retry of the camera link.
   const CaptureRetryTotals retries = capture_retries(jobs);
-  std::printf("camera link retries over %llu captures: %llu re-triggers, %llu stream rebuilds\n",
+  std::printf("camera link retries over %llu captures: %llu re-triggers, %llu stream rebuilds, %llu resent packets\n",
               static_cast<unsigned long long>(retries.captures), static_cast<unsigned long long>(retries.retriggers),
-              static_cast<unsigned long long>(retries.stream_rebuilds));
+              static_cast<unsigned long long>(retries.stream_rebuilds), static_cast<unsigned long long>(retries.resent_packets));
   EXPECT_EQ(retries.captures, 24u);
   EXPECT_EQ(retries.retriggers, 0u);
   EXPECT_EQ(retries.stream_rebuilds, 0u);
+  EXPECT_EQ(retries.resent_packets, 0u);
 }
 
 // ---- mbpoll ---------------------------------------------------------------------------------

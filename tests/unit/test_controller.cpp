@@ -240,11 +240,13 @@ TEST_F(ControllerStorage, CaptureCutsTheReportCropAndWritesItOffTheWorker) {
     ASSERT_TRUE(cap.detection.contains("edges"));
     ASSERT_FALSE(cap.detection["edges"].empty());
     const double outer = cap.detection["edges"][0]["semi_major_px"].get<double>();
-    const ImageCrop want = crop_square(frame_.view(), cap.pixel.x(), cap.pixel.y(), target_crop_half_px(outer));
+    const ImageCrop want = crop_square(frame_.view(), cap.pixel.x(), cap.pixel.y(), std::max(48.0, target_crop_half_px(outer)));
     ASSERT_TRUE(cap.detection.contains("crop"));
     const json& crop = cap.detection["crop"];
     EXPECT_EQ(crop["origin_px"][0].get<int>(), want.x0);
     EXPECT_EQ(crop["origin_px"][1].get<int>(), want.y0);
+    EXPECT_EQ(crop["frame_size_px"][0].get<int>(), frame_.width);
+    EXPECT_EQ(crop["frame_size_px"][1].get<int>(), frame_.height);
     const fs::path job = store.job_directory(c->machine_snapshot().job_serial());
     const GreyImage written = files::read_grey_image(job / crop["file"].get<std::string>());
     EXPECT_EQ(written.width, want.image.width);

@@ -286,6 +286,30 @@ TEST(Report, CropsCutAtCaptureGiveTheSameTilesWithoutTheFrames) {
   EXPECT_EQ(damaged.crops_at_capture, 5u);
 }
 
+// A crop that does not hold the whole tile (too small here; a centre moved by hole correction in
+// the daemon) is not used: the tile comes from the frame, the same as without crops.
+TEST(Report, ACropSmallerThanTheTileLeavesItToTheFrame) {
+  JobCopy copy("paper_cell_1x6");
+  ReportOptions options = fixed_options();
+  options.redetect_edges = false;
+  const AlignmentReport from_frames = cellalign::daemon::make_alignment_report(copy.dir(), options);
+  json session = load(copy.dir() / "session.json");
+  fs::create_directories(copy.dir() / "crops");
+  for (std::size_t k = 0; k < session["observations"].size(); ++k) {
+    json& o = session["observations"][k];
+    const cellalign::GreyImage image = cellalign::files::read_grey_image(copy.dir() / o["image"].get<std::string>());
+    const cellalign::ImageCrop crop = cellalign::crop_square(image.view(), o["pixel"][0].get<double>(), o["pixel"][1].get<double>(), 30);
+    const std::string file = "crops/capture_" + std::to_string(k) + ".png";
+    cellalign::files::write_grey_png(copy.dir() / file, crop.image);
+    o["detection"]["crop"] = {{"file", file}, {"origin_px", {crop.x0, crop.y0}}, {"frame_size_px", {image.width, image.height}}};
+  }
+  std::ofstream(copy.dir() / "session.json") << session.dump();
+  const AlignmentReport r = cellalign::daemon::make_alignment_report(copy.dir(), options);
+  EXPECT_EQ(r.crops, 6u);
+  EXPECT_EQ(r.crops_at_capture, 0u);
+  EXPECT_EQ(r.html, from_frames.html);
+}
+
 TEST(Report, RefusedCapturesFromTheCommandLogGetTheirOwnTile) {
   JobCopy copy("paper_cell_1x6");
   std::ofstream(copy.dir() / "events.jsonl", std::ios::app)

@@ -103,8 +103,8 @@ CellController::CellController(const DaemonConfig& config, ControllerPorts ports
       store_(store),
       clock_(clock),
       machine_(machine_options(config)),
-      log_thread_(std::make_unique<TaskThread>("cellalign-log")),
-      report_thread_(std::make_unique<TaskThread>("cellalign-report", 10, true)) {}
+      report_thread_(std::make_unique<TaskThread>("cellalign-report", 10, true)),
+      log_thread_(std::make_unique<TaskThread>("cellalign-log")) {}
 
 CellController::~CellController() { stop(); }
 
@@ -246,6 +246,7 @@ void CellController::run(const Pending& p) noexcept {
   std::string detail;
   ResultCode code = ResultCode::internal;
   capture_retries_ = {};
+  pending_crop_ = nullptr;
   operation_started_ns_.store(std::max<HostTimeNs>(1, clock_.now()), std::memory_order_relaxed);
   if (fault_hang_ms_ > 0) std::this_thread::sleep_for(std::chrono::milliseconds(fault_hang_ms_));
   try {
@@ -280,6 +281,8 @@ void CellController::run(const Pending& p) noexcept {
   }
   log_event(p, code, detail, serial, p.decision.start == JobOperation::capture ? &capture_retries_ : nullptr);
   changed();
+  if (p.decision.start == JobOperation::capture && code == ResultCode::ok && pending_crop_) report_thread_->post(std::move(pending_crop_));
+  pending_crop_ = nullptr;
   // The report for people, after the PLC has its answer, off the worker: queued behind the
   // SOLVE's event on the log thread (the report reads events.jsonl), then written on the report
   // thread, so the next command never waits for it.
@@ -394,6 +397,7 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
   facts.trigger_to_frame_ms = ms_since(t_trigger);
   facts.retriggers = camera_after.retriggers - camera_before.retriggers;
   facts.stream_rebuilds = camera_after.stream_rebuilds - camera_before.stream_rebuilds;
+  facts.resent_packets = camera_after.resent_packets - camera_before.resent_packets;
   if (frame.status != CaptureStatus::ok)
     return refuse(code_of(frame.status), std::string("camera: ") + to_string(frame.status) + ": " + frame.reason);
   const HostTimeNs t_frame = frame.frame.host_time_ns;
@@ -487,7 +491,7 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
                  {"camera_timestamp_ns", frame.frame.camera_timestamp_ns}};
   if (!d.note.empty()) c.detection["note"] = d.note;
   c.detection["edges"] = detection_edges_to_json(d.edges);
-  queue_report_crop(serial, name, frame.frame.image, d, c.detection);
+  take_report_crop(serial, name, frame.frame.image, d, c.detection);
 
   // 6. Session and machine on disk before the PLC sees the acknowledgement.
   JobMachine next = machine_snapshot();
@@ -506,25 +510,31 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
 }
 
 // The report's crop of this capture, cut now while the frame is in memory (a copy of a few
-// hundred kB) and written on the report thread, so the report never decodes whole frames again
-// and the CAPTURE's acknowledgement does not wait for it. The capture's detection names the file
-// and where it lies in the frame; until the file exists (or when it never does: a stop, a full
-// disk) the report reads the frame instead.
-void CellController::queue_report_crop(std::uint32_t serial, const std::string& name, const GreyImage& frame, const Detection& d,
-                                       nlohmann::json& detection) noexcept {
+// hundred kB) and written on the report thread once the capture is acknowledged OK (run()), so
+// the report never decodes whole frames again and the acknowledgement does not wait for it. The
+// capture's detection names the file, where it lies in the frame and the frame's size; until the
+// file exists (or when it never does: a stop, a full disk), or when the report needs more than it
+// holds (a centre moved by hole correction), the report reads the frame instead. At least 48 px
+// each side of the centre: the report's magnified inset needs up to 41. 16-bit frames get none:
+// the report scales them by the whole frame's range.
+void CellController::take_report_crop(std::uint32_t serial, const std::string& name, const GreyImage& frame, const Detection& d,
+                                      nlohmann::json& detection) noexcept {
+  pending_crop_ = nullptr;
   try {
-    if (d.edges.empty()) return;
-    ImageCrop crop = crop_square(frame.view(), d.centre_px.x(), d.centre_px.y(), target_crop_half_px(d.edges.front().semi_major));
+    if (d.edges.empty() || frame.bytes_per_pixel != 1) return;
+    const double half = std::max(48.0, target_crop_half_px(d.edges.front().semi_major));
+    ImageCrop crop = crop_square(frame.view(), d.centre_px.x(), d.centre_px.y(), half);
     if (crop.image.pixels.empty()) return;
     const std::string file = "crops/" + name + ".png";
-    detection["crop"] = {{"file", file}, {"origin_px", {crop.x0, crop.y0}}};
+    detection["crop"] = {{"file", file}, {"origin_px", {crop.x0, crop.y0}}, {"frame_size_px", {frame.width, frame.height}}};
     JobStore* store = &store_;
-    report_thread_->post([store, serial, file, crop = std::move(crop)] {
+    pending_crop_ = [store, serial, file, crop = std::move(crop)] {
       const StoreResult r = store->write_crop_png(serial, file, crop.image);
       if (!r.ok()) spdlog::warn("report crop not written (the report reads the frame instead): {}", r.error);
-    });
+    };
   } catch (const std::exception& e) {
     detection.erase("crop");
+    pending_crop_ = nullptr;
     spdlog::warn("report crop not taken: {}", e.what());
   }
 }
@@ -664,6 +674,7 @@ void CellController::log_event(const Pending& p, ResultCode code, const std::str
       if (retries != nullptr) {
         (*event)["retriggers"] = retries->retriggers;
         (*event)["stream_rebuilds"] = retries->stream_rebuilds;
+        (*event)["resent_packets"] = retries->resent_packets;
         json timing = json::object();
         const std::pair<const char*, double> stages[] = {
             {"stillness_wait", retries->stillness_wait_ms}, {"trigger_to_frame", retries->trigger_to_frame_ms},
@@ -675,8 +686,9 @@ void CellController::log_event(const Pending& p, ResultCode code, const std::str
         (*event)["timing_ms"] = std::move(timing);
       }
     }
-    if (retries != nullptr && (retries->retriggers != 0 || retries->stream_rebuilds != 0))
-      line += fmt::format(" (camera link retried: {} re-trigger(s), {} stream rebuild(s))", retries->retriggers, retries->stream_rebuilds);
+    if (retries != nullptr && (retries->retriggers != 0 || retries->stream_rebuilds != 0 || retries->resent_packets != 0))
+      line += fmt::format(" (camera link retried: {} re-trigger(s), {} stream rebuild(s), {} resent packet(s))", retries->retriggers,
+                          retries->stream_rebuilds, retries->resent_packets);
     JobStore* store = &store_;
     const bool posted = log_thread_->post([store, ok, serial, line = std::move(line), event = std::move(event)] {
       if (ok) spdlog::info("{}", line);

@@ -79,6 +79,7 @@ CaptureRetryTotals read_capture_retries(const fs::path& job_directory) noexcept 
       ++t.captures;
       t.retriggers += e.value("retriggers", std::uint64_t{0});
       t.stream_rebuilds += e.value("stream_rebuilds", std::uint64_t{0});
+      t.resent_packets += e.value("resent_packets", std::uint64_t{0});
     }
   } catch (...) {
     // A line that is not what the daemon writes (a type clash) ends the count there.
@@ -124,8 +125,16 @@ StoreResult JobStore::write_frame_png(std::uint32_t serial, const std::string& r
 
 StoreResult JobStore::write_crop_png(std::uint32_t serial, const std::string& relative, const GreyImage& image) noexcept {
   try {
-    const fs::path p = job_directory(serial) / relative;
-    if (StoreResult r = make_dir(p.parent_path()); !r.ok()) return r;
+    const fs::path job = job_directory(serial);
+    const fs::path p = job / relative;
+    // Only inside a job that still exists: a crop queued behind a prune must not recreate it.
+    std::error_code ec;
+    if (!fs::is_directory(job, ec)) return {job.string() + ": the job directory is gone"};
+    if (!fs::is_directory(p.parent_path(), ec)) {
+      fs::create_directory(p.parent_path(), ec);
+      if (ec) return {p.parent_path().string() + ": cannot create directory: " + ec.message()};
+      ::chmod(p.parent_path().c_str(), 0750);
+    }
     const std::vector<std::uint8_t> png = files::encode_grey_png(image, 6);
     return {files::try_write_file_atomic(p, std::string_view(reinterpret_cast<const char*>(png.data()), png.size()))};
   } catch (const std::exception& e) {

@@ -225,6 +225,7 @@ std::string encode_data_uri(const cv::Mat& bgr, std::size_t& bytes) {
 struct RecordedCrop {
   fs::path file;
   int x0 = 0, y0 = 0;
+  int frame_width = 0, frame_height = 0;  // 0: not recorded
 };
 std::optional<RecordedCrop> recorded_crop(const fs::path& job, const json& detection) {
   const json& crop = member(detection, "crop");
@@ -235,7 +236,15 @@ std::optional<RecordedCrop> recorded_crop(const fs::path& job, const json& detec
   if (!file || !fs::is_regular_file(*file, ec)) return std::nullopt;
   const std::int64_t x0 = origin[0].get<std::int64_t>(), y0 = origin[1].get<std::int64_t>();
   if (x0 < 0 || y0 < 0 || x0 > 1'000'000 || y0 > 1'000'000) return std::nullopt;
-  return RecordedCrop{*file, static_cast<int>(x0), static_cast<int>(y0)};
+  RecordedCrop out{*file, static_cast<int>(x0), static_cast<int>(y0)};
+  const json& size = member(crop, "frame_size_px");
+  if (size.is_array() && size.size() == 2 && size[0].is_number_integer() && size[1].is_number_integer() &&
+      size[0].get<std::int64_t>() > 0 && size[1].get<std::int64_t>() > 0 && size[0].get<std::int64_t>() < 1'000'000 &&
+      size[1].get<std::int64_t>() < 1'000'000) {
+    out.frame_width = size[0].get<int>();
+    out.frame_height = size[1].get<int>();
+  }
+  return out;
 }
 
 struct CropGeometry {
@@ -256,6 +265,9 @@ void draw_cross(cv::Mat& img, const cv::Point2d& c, double r, const cv::Scalar& 
            fixed({c.x + (diagonal ? dx : 0), c.y - (diagonal ? dy : r)}), colour, 1, cv::LINE_AA, 4);
 }
 
+// The side of the frame patch the inset magnifies (image px), from the residual it must show.
+int inset_patch_px(double residual_px) { return static_cast<int>(std::ceil(std::clamp(2.6 * residual_px + 6.0, 10.0, 80.0))); }
+
 struct CropInput {
   const GreyImage* image = nullptr;  // the whole frame, or the capture's crop of it
   int origin_x = 0, origin_y = 0;    // the frame pixel of the image's pixel (0, 0)
@@ -266,6 +278,26 @@ struct CropInput {
   const CameraModel* camera = nullptr;
   int tile_px = 200;
 };
+
+// Whether a recorded crop holds every frame pixel the tile draws: the tile's square and the
+// inset's patch, each clipped to the frame (beyond it the frame would not have them either).
+bool crop_holds_tile(const RecordedCrop& rc, const GreyImage& crop, const CropInput& in) {
+  const int side = std::max(8, static_cast<int>(std::lround(2 * in.half_px)));
+  const cv::Rect square(static_cast<int>(std::lround(in.detected.x() - side / 2.0)),
+                        static_cast<int>(std::lround(in.detected.y() - side / 2.0)), side, side);
+  const double residual = in.reprojected ? (*in.reprojected - in.detected).norm() : 0.0;
+  const int margin = inset_patch_px(residual) / 2 + 2;  // getRectSubPix reads one pixel beyond the patch
+  const cv::Rect inset(static_cast<int>(std::floor(in.detected.x())) - margin, static_cast<int>(std::floor(in.detected.y())) - margin,
+                       2 * margin + 1, 2 * margin + 1);
+  constexpr int kFar = 1 << 28;
+  const cv::Rect frame = rc.frame_width > 0 ? cv::Rect(0, 0, rc.frame_width, rc.frame_height) : cv::Rect(-kFar, -kFar, 2 * kFar, 2 * kFar);
+  const cv::Rect held(rc.x0, rc.y0, crop.width, crop.height);
+  const auto holds = [&](const cv::Rect& r) {
+    const cv::Rect need = r & frame;
+    return (need & held) == need;
+  };
+  return holds(square) && holds(inset);
+}
 
 cv::Mat draw_crop(const CropInput& in) {
   const cv::Mat grey = to_grey8(*in.image);
@@ -308,7 +340,7 @@ cv::Mat draw_crop(const CropInput& in) {
   // Inset, bottom right: the centre magnified, so a residual of a few pixels is visible.
   const double residual = in.reprojected ? (*in.reprojected - in.detected).norm() : 0.0;
   const int inset = std::max(48, in.tile_px * 9 / 25);
-  const int patch_px = static_cast<int>(std::ceil(std::clamp(2.6 * residual + 6.0, 10.0, 80.0)));  // image px in the inset
+  const int patch_px = inset_patch_px(residual);  // image px in the inset
   const double zoom = static_cast<double>(inset) / patch_px;
   cv::Mat patch;
   const cv::Point2f centre(static_cast<float>(in.detected.x() - in.origin_x), static_cast<float>(in.detected.y() - in.origin_y));
@@ -724,29 +756,33 @@ AlignmentReport make_alignment_report(const fs::path& job, const ReportOptions& 
       t.image_note = frame_rel.empty() ? "no frame recorded" : "frame path outside the job directory: " + frame_rel;
     } else {
       try {
-        // The crop the daemon cut at capture time when it is there (small), else the frame.
-        std::optional<RecordedCrop> recorded = recorded_crop(job, o.detection);
-        GreyImage image;
-        if (recorded) {
-          try {
-            image = files::read_grey_image(recorded->file);
-          } catch (const std::exception&) {
-            recorded.reset();  // a damaged crop: the frame has it all
-          }
-        }
-        if (!recorded) image = files::read_grey_image(*frame);
-        else ++report.crops_at_capture;
         CropInput in;
-        in.image = &image;
-        if (recorded) {
-          in.origin_x = recorded->x0;
-          in.origin_y = recorded->y0;
-        }
         in.detected = *o.pixel;
         in.camera = &session.camera;
         in.tile_px = tile_px;
         in.reprojected = t.reprojected;
         in.edges = edges_from_detection(o.detection);
+        in.half_px = target_crop_half_px(in.edges.empty() ? expected_radius_px : in.edges.front().a);
+        // The crop the daemon cut at capture time when it is there and holds what the tile shows
+        // (small: no frame decoded), else the frame.
+        std::optional<RecordedCrop> recorded = recorded_crop(job, o.detection);
+        GreyImage image;
+        if (recorded) {
+          try {
+            image = files::read_grey_image(recorded->file);
+            if (!crop_holds_tile(*recorded, image, in)) recorded.reset();  // e.g. a centre moved by hole correction
+          } catch (const std::exception&) {
+            recorded.reset();  // a damaged crop: the frame has it all
+          }
+        }
+        if (!recorded) {
+          image = files::read_grey_image(*frame);
+        } else {
+          ++report.crops_at_capture;
+          in.origin_x = recorded->x0;
+          in.origin_y = recorded->y0;
+        }
+        in.image = &image;
         if (in.edges.empty() && options.redetect_edges && !recorded) {
           DetectionOptions d = detect_options;
           d.camera = session.camera;
@@ -755,10 +791,8 @@ AlignmentReport make_alignment_report(const fs::path& job, const ReportOptions& 
           const DetectionReport dr = detect_target(image.view(), d);
           if (dr.ok())
             for (const Ellipse& e : dr.targets.front().edges) in.edges.push_back({e.centre, e.semi_major, e.semi_minor, e.angle_rad});
+          if (!in.edges.empty()) in.half_px = target_crop_half_px(in.edges.front().a);
         }
-        double outer = expected_radius_px;
-        if (!in.edges.empty()) outer = in.edges.front().a;
-        in.half_px = std::clamp(1.45 * outer, 16.0, 700.0);
         const cv::Mat crop = draw_crop(in);
         t.image_uri = encode_data_uri(crop, report.image_bytes);
         if (t.image_uri.empty()) t.image_note = "the crop could not be encoded";

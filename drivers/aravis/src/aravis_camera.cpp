@@ -130,6 +130,14 @@ std::uint64_t received_packets(ArvStream* stream) noexcept {
   return arv_stream_get_info_uint64_by_name(stream, "n_received_packets");
 }
 
+// Packets the camera sent again on the stream's request so far (GVSP resend; a GigE stream only).
+std::uint64_t resent_packets(ArvStream* stream) noexcept {
+  if (stream == nullptr || !ARV_IS_GV_STREAM(stream)) return 0;
+  guint64 resent = 0, missing = 0;
+  arv_gv_stream_get_statistics(ARV_GV_STREAM(stream), &resent, &missing);
+  return resent;
+}
+
 }  // namespace
 
 struct AravisCamera::Impl {
@@ -593,6 +601,25 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
   const aravis::TriggerClocks trigger_clocks = triggers[0];
   const HostTimeNs trigger_host_ns = trigger_clocks.monotonic_ns;
 
+  // Resent packets of this capture, whichever way it ends, into the status (the controller puts
+  // the difference into the capture's event: a resend is a hidden retry). The counter is the
+  // stream's: a rebuild adds the old stream's share and starts over on the new one.
+  struct ResendTally {
+    Impl& impl;
+    Connection& c;
+    std::uint64_t at_start = 0, counted = 0;
+    void add_stream_share() noexcept {
+      const std::uint64_t now = resent_packets(c.stream);
+      if (now > at_start) counted += now - at_start;
+      at_start = 0;
+    }
+    ~ResendTally() {
+      add_stream_share();
+      if (counted == 0) return;
+      std::lock_guard slock(impl.status_mutex);
+      impl.stat.resent_packets += counted;
+    }
+  } resend{*this, c, resent_packets(c.stream), 0};
   const auto triggered_at = std::chrono::steady_clock::now();
   const auto deadline = triggered_at + timeout;
   std::uint64_t packets_at_trigger = received_packets(c.stream);
@@ -619,6 +646,7 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
       if (done == completed_at_trigger && failed == failures_at_trigger && lacked == underruns_at_trigger) {
         // The stream took a frame's packets and discarded them (see build_stream): a new one.
         std::string why;
+        resend.add_stream_share();
         if (!rebuild_stream(c, why)) {
           request_reconnect(c, why, kLostAnswering);
           r.status = CaptureStatus::link_lost;

@@ -62,6 +62,7 @@ struct CameraStatus {
   std::uint64_t retriggers = 0;       // triggers sent again because no packet answered the first
   std::uint64_t stream_rebuilds = 0;  // receive streams replaced in a capture because they took packets
                                       // without yielding a frame (the frame is then triggered again)
+  std::uint64_t resent_packets = 0;   // packets the camera sent again on the host's request (GVSP resend)
   std::uint64_t reconnects = 0;
   // Changes every time the link's own thread turns its loop (at least every 100 ms while it
   // runs): the watchdog's proof that the thread is not hung. 0 while no thread runs.

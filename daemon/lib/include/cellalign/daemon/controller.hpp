@@ -120,8 +120,8 @@ class CellController {
   ResultCode do_new_job(const Pending& p, std::string& detail);
   ResultCode do_capture(const Pending& p, std::string& detail);
   ResultCode do_solve(const Pending& p, std::string& detail);
-  void queue_report_crop(std::uint32_t serial, const std::string& name, const GreyImage& frame, const Detection& d,
-                         nlohmann::json& detection) noexcept;
+  void take_report_crop(std::uint32_t serial, const std::string& name, const GreyImage& frame, const Detection& d,
+                        nlohmann::json& detection) noexcept;
   ResultCode do_abort(const Pending& p, std::string& detail);
   std::string persist(const JobMachine& m, std::uint32_t serial);
   std::string write_session(const JobMachine& m, std::uint32_t serial);
@@ -132,6 +132,7 @@ class CellController {
   struct CaptureRetries {
     std::uint64_t retriggers = 0;
     std::uint64_t stream_rebuilds = 0;
+    std::uint64_t resent_packets = 0;
     // Stages in ms: the wait for stillness, trigger to frame, the wait for the pose after the
     // frame, detection, writing the frame, the wait for the pose log's samples after the frame,
     // writing pose log, session and machine. -1: the stage did not run.
@@ -163,9 +164,13 @@ class CellController {
   std::atomic<std::uint16_t> exposure_done_request_id_{0};
   int fault_hang_ms_ = 0;
   CaptureRetries capture_retries_;  // of the capture the worker runs (worker only)
-  // Last members: destroyed first, so their queued tasks still find the store.
+  // The report crop of the capture the worker runs, posted to the report thread once that
+  // capture is acknowledged OK (worker only).
+  std::function<void()> pending_crop_;
+  // Last members: destroyed first, so their queued tasks still find the store. The log thread
+  // goes first (the destructor resets it): its SOLVE tasks post to the report thread.
+  std::unique_ptr<TaskThread> report_thread_;  // report crops and report.html after each SOLVE, nice +10
   std::unique_ptr<TaskThread> log_thread_;     // log lines and events.jsonl, in order
-  std::unique_ptr<TaskThread> report_thread_;  // report.html after each SOLVE, nice +10
 };
 
 // The job's session document: the cell template plus one observation per accepted capture.

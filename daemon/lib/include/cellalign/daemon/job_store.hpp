@@ -71,12 +71,16 @@ class JobStore {
   int keep_jobs_;
 };
 
-// What the camera link absorbed in one job's captures: the "retriggers" and "stream_rebuilds"
-// the daemon records in each CAPTURE event of events.jsonl. Unreadable lines are skipped.
+// What the camera link absorbed in one job's captures: the "retriggers", "stream_rebuilds" and
+// "resent_packets" the daemon records in each CAPTURE event of events.jsonl. Unreadable lines are
+// skipped.
 struct CaptureRetryTotals {
   std::uint64_t captures = 0;
   std::uint64_t retriggers = 0;
   std::uint64_t stream_rebuilds = 0;
+  std::uint64_t resent_packets = 0;
+  // Every retry the link absorbed: a fault that happened to recover (the tests require 0).
+  std::uint64_t hidden() const noexcept { return retriggers + stream_rebuilds + resent_packets; }
 };
 CaptureRetryTotals read_capture_retries(const std::filesystem::path& job_directory) noexcept;
 
