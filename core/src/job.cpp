@@ -291,6 +291,8 @@ json JobMachine::to_json() const {
                         {"frame_time_ns", c.frame_time_ns},
                         {"frame_id", c.frame_id},
                         {"request_id", c.request_id},
+                        {"camera_link",
+                         {{"retriggers", c.retriggers}, {"stream_rebuilds", c.stream_rebuilds}, {"resent_packets", c.resent_packets}}},
                         {"detection", c.detection}});
   }
   json j = {{"format", "cellalign.job/1"},
@@ -370,6 +372,14 @@ void JobMachine::restore(const json& j) {
     x.frame_id = integer<std::uint64_t>(c, "frame_id", cp, ~std::uint64_t{0});
     x.request_id = integer<std::uint16_t>(c, "request_id", cp, 0xFFFF);
     x.detection = member(c, "detection", cp);
+    // Hidden retries (optional: jobs recorded before they were counted have none).
+    if (const auto link = c.find("camera_link"); link != c.end()) {
+      if (!link->is_object()) throw FormatError(cp + ".camera_link", "expected an object");
+      const std::string link_path = cp + ".camera_link";
+      x.retriggers = integer<std::uint64_t>(*link, "retriggers", link_path, 1'000'000);
+      x.stream_rebuilds = integer<std::uint64_t>(*link, "stream_rebuilds", link_path, 1'000'000);
+      x.resent_packets = integer<std::uint64_t>(*link, "resent_packets", link_path, ~std::uint64_t{0} >> 1);
+    }
     m.captures_.push_back(std::move(x));
   }
   const json& r = member(j, "result", p);

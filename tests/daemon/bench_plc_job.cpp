@@ -141,8 +141,8 @@ int main(int argc, char** argv) {
     const double new_job_ms = timed(plc, PlcCommandCode::new_job, 0, code);
     if (code != 0) std::fprintf(stderr, "NEW_JOB after SOLVE: %s\n", to_string(static_cast<ResultCode>(code)));
     // The daemon's own report of the last SOLVE first (its report thread wrote the crops before
-    // it): report.html newer than that SOLVE's acknowledgement and unchanged for 1.5 s (the
-    // reports of the earlier SOLVEs are queued before it), then the report again here, timed,
+    // it): report.html newer than that SOLVE's acknowledgement and unchanged for 3 s (the
+    // reports of the earlier SOLVEs are queued before it, about 0.25 s each), then the report again here, timed,
     // with the daemon's report thread idle.
     const auto report_deadline = Clock::now() + 120s;
     bool daemon_report = false;
@@ -155,7 +155,7 @@ int main(int argc, char** argv) {
         seen = t;
         seen_since = Clock::now();
       }
-      daemon_report = !ec && seen > last_solve_at && Clock::now() - seen_since >= 1500ms;
+      daemon_report = !ec && seen > last_solve_at && Clock::now() - seen_since >= 3000ms;
       std::this_thread::sleep_for(50ms);
     }
     std::vector<double> report_ms;

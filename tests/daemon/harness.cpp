@@ -420,7 +420,7 @@ void kill_and_reap(cli::ChildProcess& child, const std::string& what) {
 }  // namespace
 
 void OwnCell::kill_daemon() { kill_and_reap(daemon_, "cellalignd"); }
-void OwnCell::stop_daemon() { daemon_.terminate(); }
+int OwnCell::stop_daemon() { return daemon_.terminate(); }
 
 void OwnCell::wait_daemon_up(std::chrono::milliseconds timeout) {
   const auto deadline = Clock::now() + timeout;

@@ -183,7 +183,7 @@ class OwnCell {
   void camera_fault(const std::string& fault);
 
   void kill_daemon();     // SIGKILL, reaped
-  void stop_daemon();     // SIGTERM (as systemd stops it), reaped
+  int stop_daemon();      // SIGTERM (as systemd stops it), reaped; its wait status
   const std::filesystem::path daemon_log() const { return dir_ / "cellalignd.log"; }
   void start_daemon();    // on the same config and state directory; waits until up
   bool daemon_running();

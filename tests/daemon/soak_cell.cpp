@@ -30,6 +30,8 @@
 #include <algorithm>
 #include <atomic>
 #include <cstdio>
+#include <cstdlib>
+#include <sys/wait.h>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -158,6 +160,9 @@ Args parse(int argc, char** argv) {
 
 int main(int argc, char** argv) {
   const Args args = parse(argc, argv);
+  // The daemon logs to its log file, not to a journal this process may have been started under
+  // (the soak reads the daemon's totals from that file).
+  ::unsetenv("JOURNAL_STREAM");
   try {
     // The RSI thread as in production (SCHED_FIFO when permitted); room for every client; a
     // short job history (each job keeps its 24 frames).
@@ -235,12 +240,15 @@ int main(int argc, char** argv) {
     stop = true;
     for (auto& t : threads) t.join();
     const json robot_after = cell.robot_statistics();
+    const double elapsed_s = std::chrono::duration<double>(SteadyClock::now() - t_start).count();
     // The daemon's own view of the same cycles: its totals, logged when it stops (SIGTERM, as
     // systemd stops it). Late answers it counts are its receive thread's (or the machine's);
     // sequence gaps are cycles that never reached it.
-    cell.stop_daemon();
+    const int stop_status = cell.stop_daemon();
     unsigned long long d_packets = 0, d_late = 0, d_gaps = 0, d_malformed = 0;
     bool daemon_view = false;
+    if (!WIFEXITED(stop_status) || WEXITSTATUS(stop_status) != 0)
+      std::printf("soak_cell: cellalignd did not stop cleanly on SIGTERM (wait status %d)\n", stop_status);
     {
       std::ifstream in(cell.daemon_log());
       const std::string key = "pose link totals at stop: ";
@@ -250,7 +258,6 @@ int main(int argc, char** argv) {
                                     "%llu datagrams, %llu answered late or not at all, %llu sequence gaps, %llu malformed",
                                     &d_packets, &d_late, &d_gaps, &d_malformed) == 4;
     }
-    const double elapsed_s = std::chrono::duration<double>(SteadyClock::now() - t_start).count();
 
     std::vector<double> all;
     std::uint64_t modbus_errors = 0;

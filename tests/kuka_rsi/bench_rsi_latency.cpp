@@ -172,8 +172,13 @@ int main(int argc, char** argv) {
   for (const Row& r : rows) {
     if (r.mode.rfind("SCHED_FIFO", 0) != 0) continue;
     const double p999_us = static_cast<double>(r.stats.reply_latency.quantile_ns(0.999)) * 1e-3;
-    const bool met = p999_us < 1000 && r.realtime == "granted";
-    std::printf("bar: SCHED_FIFO p99.9 %.0f us < 1000 us (real-time %s): %s\n", p999_us, r.realtime.c_str(), met ? "met" : "MISSED");
+    // The quantile is its 2 us bin's upper edge: 1000 means below 1 ms. Replies: at least 90 % of
+    // the cycles, so an empty run cannot pass.
+    const bool replied = static_cast<double>(r.stats.answers) >= 0.9 * 250.0 * seconds;
+    const bool met = p999_us <= 1000 && r.realtime == "granted" && replied;
+    std::printf("bar: SCHED_FIFO p99.9 %.0f us < 1 ms (bin upper edge <= 1000), real-time %s, %llu replies of %.0f cycles: %s\n",
+                p999_us, r.realtime.c_str(), static_cast<unsigned long long>(r.stats.answers), 250.0 * seconds,
+                met ? "met" : "MISSED");
     ok = ok && met;
   }
   return ok ? 0 : 1;

@@ -175,6 +175,9 @@ TEST(JobMachine, PersistenceRoundTripIsExact) {
     m.on_command(command(PlcCommandCode::capture, static_cast<std::uint16_t>(p + 1), p));
     JobCapture c = capture_of(p - 1u);
     c.pixel.x() += 1.0 / 3.0;
+    c.retriggers = p;
+    c.stream_rebuilds = p % 2;
+    c.resent_packets = 1000u * p;
     m.finish_capture(ResultCode::ok, c, c.pixel, 0.873);
   }
   m.on_command(command(PlcCommandCode::solve, 30));
@@ -191,7 +194,31 @@ TEST(JobMachine, PersistenceRoundTripIsExact) {
   EXPECT_EQ(back.to_json().dump(), text);
   EXPECT_EQ(back.registers(3, 0xF, true, WordOrder::cdab), m.registers(3, 0xF, true, WordOrder::cdab));
   EXPECT_EQ(back.captures()[2].pixel.x(), m.captures()[2].pixel.x());
+  EXPECT_EQ(back.captures()[2].retriggers, 3u);
+  EXPECT_EQ(back.captures()[2].stream_rebuilds, 1u);
+  EXPECT_EQ(back.captures()[2].resent_packets, 3000u);
   EXPECT_EQ(back.state(true), PlcStateValue::ready);
+}
+
+// A job recorded before the camera link's retries were counted has no "camera_link": 0 each. A
+// malformed one is refused with its path.
+TEST(JobMachine, CameraLinkRetriesAreOptionalButChecked) {
+  JobMachine m = machine_with_job();
+  m.on_command(command(PlcCommandCode::capture, 2, 1));
+  m.finish_capture(ResultCode::ok, capture_of(0), Eigen::Vector2d(1, 2), 0.9);
+  nlohmann::json j = m.to_json();
+  j["captures"][0].erase("camera_link");
+  JobMachine old_job({6, 4, 3, 100});
+  old_job.restore(j);
+  EXPECT_EQ(old_job.captures()[0].retriggers + old_job.captures()[0].stream_rebuilds + old_job.captures()[0].resent_packets, 0u);
+  j["captures"][0]["camera_link"] = {{"retriggers", -1}, {"stream_rebuilds", 0}, {"resent_packets", 0}};
+  JobMachine back({6, 4, 3, 100});
+  try {
+    back.restore(j);
+    FAIL() << "accepted a negative retry count";
+  } catch (const FormatError& e) {
+    EXPECT_EQ(e.path(), "captures[0].camera_link.retriggers");
+  }
 }
 
 TEST(JobMachine, RestoreRefusesDamagedDocumentsWithThePath) {

@@ -72,6 +72,10 @@ struct JobCapture {
   std::int64_t frame_time_ns = 0;
   std::uint64_t frame_id = 0;
   std::uint16_t request_id = 0;
+  // What the camera link absorbed to get this frame (hidden retries; 0 when it worked at once).
+  std::uint64_t retriggers = 0;
+  std::uint64_t stream_rebuilds = 0;
+  std::uint64_t resent_packets = 0;
   nlohmann::json detection;  // the detector's report, for the session's `detection`
 };
 

@@ -395,9 +395,11 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
   CaptureResult frame = ports_.camera->capture(std::chrono::milliseconds(static_cast<std::int64_t>(config_.camera.frame_timeout_ms)));
   const CameraStatus camera_after = ports_.camera->status();
   facts.trigger_to_frame_ms = ms_since(t_trigger);
-  facts.retriggers = camera_after.retriggers - camera_before.retriggers;
-  facts.stream_rebuilds = camera_after.stream_rebuilds - camera_before.stream_rebuilds;
-  facts.resent_packets = camera_after.resent_packets - camera_before.resent_packets;
+  // Counters only grow; a status that failed (zeros) must not wrap into a huge count.
+  const auto grown = [](std::uint64_t after, std::uint64_t before) { return after > before ? after - before : 0; };
+  facts.retriggers = grown(camera_after.retriggers, camera_before.retriggers);
+  facts.stream_rebuilds = grown(camera_after.stream_rebuilds, camera_before.stream_rebuilds);
+  facts.resent_packets = grown(camera_after.resent_packets, camera_before.resent_packets);
   if (frame.status != CaptureStatus::ok)
     return refuse(code_of(frame.status), std::string("camera: ") + to_string(frame.status) + ": " + frame.reason);
   const HostTimeNs t_frame = frame.frame.host_time_ns;
@@ -482,6 +484,9 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
   c.frame_time_ns = t_frame;
   c.frame_id = frame.frame.frame_id;
   c.request_id = p.command.request_id;
+  c.retriggers = facts.retriggers;
+  c.stream_rebuilds = facts.stream_rebuilds;
+  c.resent_packets = facts.resent_packets;
   c.detection = {{"status", "ok"},
                  {"centre_px", {d.centre_px.x(), d.centre_px.y()}},
                  {"sigma_px", d.sigma_px},

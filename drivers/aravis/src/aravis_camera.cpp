@@ -611,7 +611,7 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
     void add_stream_share() noexcept {
       const std::uint64_t now = resent_packets(c.stream);
       if (now > at_start) counted += now - at_start;
-      at_start = 0;
+      at_start = now;
     }
     ~ResendTally() {
       add_stream_share();
@@ -647,7 +647,9 @@ CaptureResult AravisCamera::Impl::capture(std::chrono::milliseconds timeout) {
         // The stream took a frame's packets and discarded them (see build_stream): a new one.
         std::string why;
         resend.add_stream_share();
-        if (!rebuild_stream(c, why)) {
+        const bool rebuilt = rebuild_stream(c, why);
+        resend.at_start = resent_packets(c.stream);  // the new stream's count (or the old one's, kept)
+        if (!rebuilt) {
           request_reconnect(c, why, kLostAnswering);
           r.status = CaptureStatus::link_lost;
           r.reason = why;

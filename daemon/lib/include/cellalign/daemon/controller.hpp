@@ -167,8 +167,8 @@ class CellController {
   // The report crop of the capture the worker runs, posted to the report thread once that
   // capture is acknowledged OK (worker only).
   std::function<void()> pending_crop_;
-  // Last members: destroyed first, so their queued tasks still find the store. The log thread
-  // goes first (the destructor resets it): its SOLVE tasks post to the report thread.
+  // Last members: destroyed first, so their queued tasks still find the store. The log thread,
+  // declared last, goes first: its SOLVE tasks post to the report thread.
   std::unique_ptr<TaskThread> report_thread_;  // report crops and report.html after each SOLVE, nice +10
   std::unique_ptr<TaskThread> log_thread_;     // log lines and events.jsonl, in order
 };
