@@ -11,6 +11,9 @@ endif()
 
 option(CELLALIGN_WERROR "Treat warnings as errors" OFF)
 option(CELLALIGN_BUILD_TESTS "Build tests and benchmarks" ON)
+# The sanitizer trees build what their ctest runs: the benches that are no ctest, and the timing
+# tests (label timing, not run under instrumentation), are left out of `all` (docs/ci.md).
+option(CELLALIGN_CTEST_TARGETS_ONLY "Leave benches that are no ctest and the timing tests out of the default build" OFF)
 
 # Warnings for our own code only; third-party headers come in as SYSTEM through imported targets.
 add_library(cellalign_warnings INTERFACE)
@@ -39,4 +42,13 @@ if(CELLALIGN_BUILD_TESTS)
   find_package(GTest REQUIRED)
   find_package(benchmark REQUIRED)
   add_subdirectory(tests)
+  if(CELLALIGN_CTEST_TARGETS_ONLY)
+    foreach(target bench_solve_time bench_minimal_solvers bench_detection bench_detection_speed bench_render
+                   bench_camera_link bench_rsi_latency bench_plc_server bench_pose_log bench_modbus_pose
+                   bench_plc_job bench_plc_poll soak_cell)
+      if(TARGET ${target})
+        set_target_properties(${target} PROPERTIES EXCLUDE_FROM_ALL TRUE)
+      endif()
+    endforeach()
+  endif()
 endif()
