@@ -30,6 +30,11 @@ set(CELLALIGN_SOLVER_BENCH_TRIALS 5000 CACHE STRING "trials of the solver accura
 add_test(NAME solver_accuracy_bars COMMAND bench_solver_accuracy ${CELLALIGN_SOLVER_BENCH_TRIALS} 1)
 set_tests_properties(solver_accuracy_bars PROPERTIES TIMEOUT 900)
 
+# Board detection on the paper camera's full-size frames: every frame decided in <= 2 s, three
+# timed runs each (a timing bar: label timing, run alone after the rest).
+add_test(NAME board_detection_full_size COMMAND bench_board_detection 3)
+set_tests_properties(board_detection_full_size PROPERTIES TIMEOUT 300 LABELS timing RUN_SERIAL TRUE)
+
 # Driver and daemon tests: one folder each, with its own CMakeLists (they link driver targets).
 foreach(suite aravis kuka_rsi kuka_modbus plc_modbus replay daemon fuzz)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${suite}/CMakeLists.txt)

@@ -1,5 +1,6 @@
 // Renderers of calibration boards and hole plates (see calibration_targets.hpp).
 #include "cellalign/calibration_targets.hpp"
+#include "cellalign/render_scenes.hpp"
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
@@ -77,6 +78,23 @@ void check_camera(const CameraModel& c) {
 }
 
 }  // namespace
+
+BoardRenderScene paper_board_scene(const BoardModel& board, const Eigen::Vector3d& centre_camera_mm, double tilt_x_deg,
+                                   double tilt_y_deg, std::uint64_t seed) {
+  BoardRenderScene s;
+  s.camera = paper_scene_camera();
+  s.board = board;
+  s.seed = seed;
+  Eigen::Vector3d mid = Eigen::Vector3d::Zero();
+  const std::vector<Eigen::Vector3d> points = board_points(board);
+  for (const Eigen::Vector3d& p : points) mid += p;
+  if (!points.empty()) mid /= static_cast<double>(points.size());
+  const Eigen::Matrix3d camera_rot_board = (Eigen::AngleAxisd(deg_to_rad(tilt_y_deg), Eigen::Vector3d::UnitY()) *
+                                            Eigen::AngleAxisd(deg_to_rad(tilt_x_deg), Eigen::Vector3d::UnitX()))
+                                               .toRotationMatrix();
+  s.camera_from_board = make_transform(camera_rot_board, centre_camera_mm - camera_rot_board * mid);
+  return s;
+}
 
 RenderedBoard render_board(const BoardRenderScene& s) {
   check_camera(s.camera);

@@ -77,64 +77,136 @@ cv::Mat grey8_from_view(const ImageView& image) {
 
 }  // namespace
 
+namespace {
+
+std::string board_name(const BoardModel& b) {
+  return std::string(to_string(b.kind)) + " " + std::to_string(b.cols) + "x" + std::to_string(b.rows);
+}
+
+// A copy halved (2 x 2 box average) until its long side is at most kBoardCoarseSidePx. Coarse
+// pixel c covers full pixels 2c and 2c + 1, so its centre maps to 2c + 0.5 per level.
+struct CoarseImage {
+  cv::Mat image;
+  int levels = 0;
+  cv::Point2f to_full(const cv::Point2f& p) const {
+    const float scale = static_cast<float>(1 << levels);
+    const float shift = (scale - 1.0F) / 2.0F;
+    return {p.x * scale + shift, p.y * scale + shift};
+  }
+};
+
+CoarseImage coarse_copy(const cv::Mat& grey) {
+  CoarseImage c{grey, 0};
+  while (std::max(c.image.cols, c.image.rows) > kBoardCoarseSidePx && c.levels < 6) {
+    cv::Mat half;
+    cv::resize(c.image, half, cv::Size(c.image.cols / 2, c.image.rows / 2), 0, 0, cv::INTER_AREA);
+    c.image = half;
+    ++c.levels;
+  }
+  return c;
+}
+
+void find_chessboard(const cv::Mat& grey, const BoardModel& board, BoardDetection& d) {
+  const cv::Size size(board.cols, board.rows);
+  const CoarseImage coarse = coarse_copy(grey);
+  // The fast check first: a frame with no board costs milliseconds, not the finder's full search.
+  if (!cv::checkChessboard(coarse.image, size)) {
+    d.outcome = BoardOutcome::no_board;
+    d.reason = "no " + board_name(board) + " in view";
+    return;
+  }
+  std::vector<cv::Point2f> pts;
+  if (!cv::findChessboardCorners(coarse.image, size, pts,
+                                 cv::CALIB_CB_ADAPTIVE_THRESH | cv::CALIB_CB_NORMALIZE_IMAGE | cv::CALIB_CB_FAST_CHECK) ||
+      pts.size() != static_cast<std::size_t>(board.cols) * static_cast<std::size_t>(board.rows)) {
+    d.outcome = BoardOutcome::partial_board;
+    d.reason = "a chessboard is in view but not all " + std::to_string(board.cols) + "x" + std::to_string(board.rows) +
+               " corners: partly out of the frame, covered, or too oblique";
+    return;
+  }
+  for (cv::Point2f& p : pts) p = coarse.to_full(p);
+  // Refinement window from the corner spacing: large enough to see the saddle, small enough not
+  // to reach the neighbouring corners. It must also hold the coarse corner's error (about one
+  // coarse pixel), hence at least 2^levels + 2.
+  double spacing = 1e9;
+  const auto at = [&](int r, int c) {
+    return static_cast<std::size_t>(r) * static_cast<std::size_t>(board.cols) + static_cast<std::size_t>(c);
+  };
+  for (int r = 0; r < board.rows; ++r)
+    for (int c = 0; c + 1 < board.cols; ++c) {
+      const cv::Point2f dd = pts[at(r, c + 1)] - pts[at(r, c)];
+      spacing = std::min(spacing, std::hypot(static_cast<double>(dd.x), static_cast<double>(dd.y)));
+    }
+  const int half = std::clamp(static_cast<int>(spacing * 0.35), 2, std::max(15, (1 << coarse.levels) + 2));
+  cv::cornerSubPix(grey, pts, cv::Size(half, half), cv::Size(-1, -1),
+                   cv::TermCriteria(cv::TermCriteria::EPS + cv::TermCriteria::COUNT, 50, 1e-4));
+  d.points_px.reserve(pts.size());
+  for (const cv::Point2f& p : pts) d.points_px.emplace_back(static_cast<double>(p.x), static_cast<double>(p.y));
+  d.found = true;
+  d.outcome = BoardOutcome::found;
+}
+
+void find_circle_grid(const cv::Mat& grey, const BoardModel& board, BoardDetection& d) {
+  const cv::Size size(board.cols, board.rows);
+  // OpenCV's default blob detector accepts 25 to 5000 px^2: circles of a board filling the
+  // view (radius > 40 px) would not be found. Any area up to the image's share per circle.
+  cv::SimpleBlobDetector::Params blobs;
+  blobs.minArea = 25;
+  blobs.maxArea = static_cast<float>(static_cast<double>(grey.total()) / (static_cast<double>(board.cols) * static_cast<double>(board.rows)));
+  blobs.maxArea = std::max(blobs.maxArea, 5000.0F);
+  const cv::Ptr<cv::SimpleBlobDetector> detector = cv::SimpleBlobDetector::create(blobs);
+  const int grid = board.kind == BoardKind::circles ? cv::CALIB_CB_SYMMETRIC_GRID : cv::CALIB_CB_ASYMMETRIC_GRID;
+  std::vector<cv::Point2f> pts;
+  bool found = cv::findCirclesGrid(grey, size, pts, grid, detector);
+  // The graph-based grid search misses small grids (4 x 3) that the clustering one finds.
+  if (!found) found = cv::findCirclesGrid(grey, size, pts, grid | cv::CALIB_CB_CLUSTERING, detector);
+  if (!found || pts.size() != static_cast<std::size_t>(board.cols) * static_cast<std::size_t>(board.rows)) {
+    d.outcome = BoardOutcome::no_board;
+    d.reason = "no " + board_name(board) + " found";
+    return;
+  }
+  d.points_px.reserve(pts.size());
+  for (const cv::Point2f& p : pts) d.points_px.emplace_back(static_cast<double>(p.x), static_cast<double>(p.y));
+  d.found = true;
+  d.outcome = BoardOutcome::found;
+}
+
+}  // namespace
+
+const char* to_string(BoardOutcome outcome) noexcept {
+  switch (outcome) {
+    case BoardOutcome::found: return "found";
+    case BoardOutcome::no_board: return "no_board";
+    case BoardOutcome::partial_board: return "partial_board";
+    case BoardOutcome::bad_input: return "bad_input";
+    case BoardOutcome::finder_failed: return "finder_failed";
+  }
+  return "?";
+}
+
 BoardDetection detect_board(const ImageView& image, const BoardModel& board) noexcept {
   BoardDetection d;
   try {
     if (std::string p = board_model_problem(board); !p.empty()) {
+      d.outcome = BoardOutcome::bad_input;
       d.reason = "board: " + p;
       return d;
     }
     if (image.data == nullptr || image.width < 16 || image.height < 16 ||
         (image.bytes_per_pixel != 1 && image.bytes_per_pixel != 2) ||
         image.stride < static_cast<std::size_t>(image.width) * static_cast<std::size_t>(image.bytes_per_pixel)) {
+      d.outcome = BoardOutcome::bad_input;
       d.reason = "not a usable grey image";
       return d;
     }
     const cv::Mat grey = grey8_from_view(image);
-    const cv::Size size(board.cols, board.rows);
-    std::vector<cv::Point2f> pts;
-    bool found = false;
-    if (board.kind == BoardKind::chessboard) {
-      found = cv::findChessboardCorners(grey, size, pts, cv::CALIB_CB_ADAPTIVE_THRESH | cv::CALIB_CB_NORMALIZE_IMAGE);
-      if (found) {
-        // Refinement window from the corner spacing: large enough to see the saddle, small enough
-        // not to reach the neighbouring corners.
-        double spacing = 1e9;
-        const auto at = [&](int r, int c) {
-          return static_cast<std::size_t>(r) * static_cast<std::size_t>(board.cols) + static_cast<std::size_t>(c);
-        };
-        for (int r = 0; r < board.rows; ++r)
-          for (int c = 0; c + 1 < board.cols; ++c) {
-            const cv::Point2f dd = pts[at(r, c + 1)] - pts[at(r, c)];
-            spacing = std::min(spacing, std::hypot(static_cast<double>(dd.x), static_cast<double>(dd.y)));
-          }
-        const int half = std::clamp(static_cast<int>(spacing * 0.35), 2, 15);
-        cv::cornerSubPix(grey, pts, cv::Size(half, half), cv::Size(-1, -1),
-                         cv::TermCriteria(cv::TermCriteria::EPS + cv::TermCriteria::COUNT, 50, 1e-4));
-      }
-    } else {
-      // OpenCV's default blob detector accepts 25 to 5000 px^2: circles of a board filling the
-      // view (radius > 40 px) would not be found. Any area up to the image's share per circle.
-      cv::SimpleBlobDetector::Params blobs;
-      blobs.minArea = 25;
-      blobs.maxArea = static_cast<float>(static_cast<double>(grey.total()) / (static_cast<double>(board.cols) * static_cast<double>(board.rows)));
-      blobs.maxArea = std::max(blobs.maxArea, 5000.0F);
-      const cv::Ptr<cv::SimpleBlobDetector> detector = cv::SimpleBlobDetector::create(blobs);
-      const int grid = board.kind == BoardKind::circles ? cv::CALIB_CB_SYMMETRIC_GRID : cv::CALIB_CB_ASYMMETRIC_GRID;
-      found = cv::findCirclesGrid(grey, size, pts, grid, detector);
-      // The graph-based grid search misses small grids (4 x 3) that the clustering one finds.
-      if (!found) found = cv::findCirclesGrid(grey, size, pts, grid | cv::CALIB_CB_CLUSTERING, detector);
-    }
-    if (!found || pts.size() != static_cast<std::size_t>(board.cols) * static_cast<std::size_t>(board.rows)) {
-      d.reason = std::string("no ") + to_string(board.kind) + " " + std::to_string(board.cols) + "x" +
-                 std::to_string(board.rows) + " found";
-      return d;
-    }
-    d.points_px.reserve(pts.size());
-    for (const cv::Point2f& p : pts) d.points_px.emplace_back(static_cast<double>(p.x), static_cast<double>(p.y));
-    d.found = true;
+    if (board.kind == BoardKind::chessboard)
+      find_chessboard(grey, board, d);
+    else
+      find_circle_grid(grey, board, d);
   } catch (const std::exception& e) {
     d.found = false;
+    d.outcome = BoardOutcome::finder_failed;
     d.points_px.clear();
     d.reason = std::string("board finder failed: ") + e.what();
   }

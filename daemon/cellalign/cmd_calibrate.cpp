@@ -191,6 +191,7 @@ int run_intrinsics(const IntrinsicsArgs& a) {
   std::vector<IntrinsicsView> views;
   std::vector<std::size_t> view_image;
   std::vector<std::string> without_board;
+  nlohmann::json skipped = nlohmann::json::array();
   int width = 0, height = 0;
   for (std::size_t i = 0; i < a.images.size(); ++i) {
     progress.step("image " + std::to_string(i + 1) + "/" + std::to_string(a.images.size()) + ": " + a.images[i]);
@@ -213,6 +214,7 @@ int run_intrinsics(const IntrinsicsArgs& a) {
     if (!d.found) {
       std::cerr << who << ": " << a.images[i] << ": " << d.reason << " (image skipped)\n";
       without_board.push_back(a.images[i]);
+      skipped.push_back({{"image", a.images[i]}, {"outcome", to_string(d.outcome)}, {"reason", d.reason}});
     } else {
       views.push_back({a.images[i], d.points_px});
       view_image.push_back(i);
@@ -272,6 +274,7 @@ int run_intrinsics(const IntrinsicsArgs& a) {
     for (const IntrinsicsViewReport& v : r.views)
       j["views"].push_back({{"image", v.name}, {"rms_px", v.rms_px}, {"outlier", v.outlier}, {"used", v.used}});
     j["images_without_board"] = without_board;
+    j["images_skipped"] = skipped;
     j["coverage"] = r.coverage;
     j["corners_covered"] = {{"top_left", r.corners_covered[0]}, {"top_right", r.corners_covered[1]},
                             {"bottom_left", r.corners_covered[2]}, {"bottom_right", r.corners_covered[3]}};

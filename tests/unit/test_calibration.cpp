@@ -190,6 +190,39 @@ TEST(CalibrationIntrinsics, LargeCirclesOfABoardFillingTheViewAreFound) {
   }
 }
 
+// The paper's camera's own frames (2448 x 2050): a whole board is found and refined in the full
+// frame, a board partly out of view and a frame with no board are skipped, each with its outcome.
+// (The time per frame, bar 2 s, is bench_board_detection's.)
+TEST(CalibrationBoards, FullSizeFramesWholePartialAndEmpty) {
+  const BoardModel board{BoardKind::chessboard, 9, 6, 10.0};
+  {
+    const RenderedBoard r = render_board(paper_board_scene(board, {5, -4, 400}, 25, -10, 11));
+    ASSERT_TRUE(r.all_in_view);
+    const BoardDetection d = detect_board(r.image.view(), board);
+    ASSERT_EQ(d.outcome, BoardOutcome::found) << d.reason;
+    ASSERT_TRUE(d.found);
+    ASSERT_EQ(d.points_px.size(), r.true_points_px.size());
+    double worst = 0;
+    for (std::size_t k = 0; k < d.points_px.size(); ++k) worst = std::max(worst, (d.points_px[k] - r.true_points_px[k]).norm());
+    // cornerSubPix in the full frame, not the coarse corner (one coarse pixel is 4 px here).
+    EXPECT_LT(worst, 0.3);
+  }
+  {
+    const RenderedBoard r = render_board(paper_board_scene(board, {50, 0, 400}, 17, 0, 12));
+    ASSERT_FALSE(r.all_in_view);
+    const BoardDetection d = detect_board(r.image.view(), board);
+    EXPECT_EQ(d.outcome, BoardOutcome::partial_board) << d.reason;
+    EXPECT_FALSE(d.found);
+    EXPECT_TRUE(d.points_px.empty());
+  }
+  {
+    const RenderedFrame f = render_frame(paper_hole_scene(400, 10, 0, {1224, 1025}, 3));
+    const BoardDetection d = detect_board(f.image.view(), board);
+    EXPECT_EQ(d.outcome, BoardOutcome::no_board) << d.reason;
+    EXPECT_FALSE(d.found);
+  }
+}
+
 // Exact projections plus Gaussian noise: the estimator itself, with k3 and skew free.
 std::vector<IntrinsicsView> synthetic_views(const CameraModel& cam, const BoardModel& board, double sigma, std::uint64_t seed) {
   std::mt19937_64 rng(seed);

@@ -119,6 +119,43 @@ Transform plate_camera_from_flange(const PlateModel& p) {
   return make_transform(r_fc, c - r_fc.col(2) * 220.0).inverse();
 }
 
+// The paper camera's own frames, as a real calibration set has them: whole boards, one partly out
+// of view, one with no board. The two are skipped with their outcomes; the camera is calibrated.
+TEST(CliCalibrate, IntrinsicsOnFullSizeFramesSkipsPartialAndEmptyOnes) {
+  const fs::path dir = temp_dir("full_size");
+  const BoardModel board{BoardKind::chessboard, 9, 6, 10.0};
+  const double views[6][5] = {{0, 0, 400, 30, 0},    {0, 0, 400, -30, 0},   {0, 0, 410, 0, 30},
+                              {0, 0, 410, 0, -30},   {-5, 4, 390, 22, 22},  {6, -3, 420, -22, 22}};
+  std::string args;
+  for (int i = 0; i < 6; ++i) {
+    const RenderedBoard r = render_board(
+        paper_board_scene(board, {views[i][0], views[i][1], views[i][2]}, views[i][3], views[i][4], 40 + static_cast<std::uint64_t>(i)));
+    ASSERT_TRUE(r.all_in_view) << i;
+    const fs::path p = dir / ("board_" + std::to_string(i) + ".png");
+    files::write_grey_png(p, r.image);
+    args += " " + p.string();
+  }
+  const RenderedBoard partial = render_board(paper_board_scene(board, {50, 0, 400}, 17, 0, 50));
+  ASSERT_FALSE(partial.all_in_view);
+  files::write_grey_png(dir / "partial.png", partial.image);
+  files::write_grey_png(dir / "hole.png", render_frame(paper_hole_scene(400, 10, 0, {1224, 1025}, 51)).image);
+  const testing::CliRun r = run_cli("calibrate intrinsics --board chessboard --cols 9 --rows 6 --pitch 10 --no-k3 --json" + args + " " +
+                                    (dir / "partial.png").string() + " " + (dir / "hole.png").string());
+  ASSERT_EQ(r.exit_code, 0) << r.out;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  EXPECT_EQ(j["views"].size(), 6u);
+  ASSERT_EQ(j["images_skipped"].size(), 2u);
+  EXPECT_EQ(j["images_skipped"][0]["image"], (dir / "partial.png").string());
+  EXPECT_EQ(j["images_skipped"][0]["outcome"], "partial_board");
+  EXPECT_EQ(j["images_skipped"][1]["image"], (dir / "hole.png").string());
+  EXPECT_EQ(j["images_skipped"][1]["outcome"], "no_board");
+  const CameraModel c = parse_camera_document(j);
+  const CameraModel truth = paper_scene_camera();
+  EXPECT_NEAR(c.fx, truth.fx, 0.01 * truth.fx);
+  EXPECT_NEAR(c.fy, truth.fy, 0.01 * truth.fy);
+  EXPECT_LT(j["rms_px"].get<double>(), 0.2);
+}
+
 TEST(CliCalibrate, HandEyeFromRenderedPlateWithTheShippedTable2File) {
   const fs::path dir = temp_dir("plate");
   CameraModel cam = paper_scene_camera();  // at half resolution, same field of view

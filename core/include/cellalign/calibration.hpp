@@ -46,13 +46,29 @@ std::string board_model_problem(const BoardModel& board);
 // The board's points in the order the finder returns them (row by row). Throws only bad_alloc.
 std::vector<Eigen::Vector3d> board_points(const BoardModel& board);
 
+// Why a board was or was not taken from an image. A calibration set has frames without a board,
+// or with only part of one: those are skipped with their outcome, never waited on.
+enum class BoardOutcome {
+  found,
+  no_board,       // nothing board-like in view
+  partial_board,  // a board is in view, but not all cols x rows points (out of frame, covered, too oblique)
+  bad_input,      // not a usable grey image, or not a usable board model
+  finder_failed,  // the finder raised an error
+};
+const char* to_string(BoardOutcome outcome) noexcept;
+
 struct BoardDetection {
   bool found = false;
+  BoardOutcome outcome = BoardOutcome::no_board;
   std::string reason;                      // why not, one line
   std::vector<Eigen::Vector2d> points_px;  // distorted pixels, board_points order
 };
 
-// OpenCV's chessboard finder + cornerSubPix, or the circle-grid finder (blob centres). Never throws.
+// Chessboards: coarse to fine. OpenCV's finder runs on a copy halved until its long side is at
+// most kBoardCoarseSidePx (with its fast check first), and cornerSubPix refines the corners in
+// the full frame. OpenCV 4.6's finder alone stalls for minutes on a full 2448 x 2050 frame that
+// holds part of a board. Circle grids: OpenCV's grid finder. Never throws.
+inline constexpr int kBoardCoarseSidePx = 800;
 BoardDetection detect_board(const ImageView& image, const BoardModel& board) noexcept;
 
 // ---------------------------------------------------------------------------------------------

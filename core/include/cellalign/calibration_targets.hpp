@@ -37,6 +37,12 @@ struct RenderedBoard {
 // Throws std::invalid_argument for an unusable scene (bad camera or board, board behind the camera).
 RenderedBoard render_board(const BoardRenderScene& scene);
 
+// The paper's full-size camera (2448 x 2050) looking at `board`: the centre of the board's
+// points at `centre_camera_mm` (camera frame), the board tilted by `tilt_x_deg` about the
+// camera's x axis, then `tilt_y_deg` about its y axis. Throws only bad_alloc.
+BoardRenderScene paper_board_scene(const BoardModel& board, const Eigen::Vector3d& centre_camera_mm, double tilt_x_deg,
+                                   double tilt_y_deg, std::uint64_t seed);
+
 struct PlateRenderScene {
   CameraModel camera;
   Transform camera_from_flange = Transform::Identity();
