@@ -59,9 +59,12 @@ struct SolveArgs {
 // Runs the detector on every observation that has an image and no pixel (the session contract:
 // "with only image the solve runs detection first"). A detected centre becomes the pixel; the
 // detector's report goes into the observation's `detection`; a refusal leaves the pixel empty,
-// so the solve sets the observation aside with the detector's reason. Throws FormatError for a
-// bad target block.
-std::vector<std::string> detect_missing_pixels(Session& session, const std::filesystem::path& session_dir) {
+// so the solve sets the observation aside with the detector's reason; so does a file that is there
+// but does not decode (a damaged frame). An image file that is not there means the session and
+// its folder do not belong together: bad input, listed in `missing` ("observations[3].image
+// 'f.png': no such file (...)"), one line per image. Throws FormatError for a bad target block.
+std::vector<std::string> detect_missing_pixels(Session& session, const std::filesystem::path& session_dir,
+                                               std::vector<std::string>& missing) {
   std::vector<std::string> refused(session.observations.size());
   const DetectionOptions options = detection_options_from_session(session);
   const auto started = std::chrono::steady_clock::now();
@@ -72,6 +75,11 @@ std::vector<std::string> detect_missing_pixels(Session& session, const std::file
     if (std::chrono::steady_clock::now() - started > std::chrono::seconds(1))
       std::cerr << "\rdetecting " << (k + 1) << " of " << session.observations.size() << std::flush;
     const std::filesystem::path file = session_dir / *o.image;
+    std::error_code ec;
+    if (!std::filesystem::is_regular_file(file, ec)) {
+      missing.push_back("observations[" + std::to_string(k) + "].image '" + *o.image + "': no such file (" + file.string() + ")");
+      continue;
+    }
     try {
       const GreyImage image = read_grey_image(file);
       const DetectionReport r = detect_target(image.view(), options);
@@ -86,6 +94,7 @@ std::vector<std::string> detect_missing_pixels(Session& session, const std::file
         refused[k] = std::string("detection refused: ") + to_string(r.status) + ": " + r.reason;
       }
     } catch (const std::exception& e) {
+      // There but damaged: a bad frame, set aside like a refused one.
       o.detection = {{"status", "bad_image"}, {"reason", e.what()}};
       refused[k] = std::string("image unreadable: ") + e.what();
     }
@@ -153,12 +162,18 @@ int run_solve(const SolveArgs& a) {
       if (!refused[k].empty()) p.observations[k].set_aside_reason = refused[k];
     return p;
   };
+  std::vector<std::string> missing;
   try {
     session = parse_session_text(read_file_bounded(a.session));
-    refused = detect_missing_pixels(session, dir);
+    refused = detect_missing_pixels(session, dir, missing);
     problem = problem_of_session();
   } catch (const std::exception& e) {
     std::cerr << "cellalign solve: " << a.session << ": " << e.what() << "\n";
+    return kExitBadInput;
+  }
+  if (!missing.empty()) {
+    for (const std::string& m : missing) std::cerr << "cellalign solve: " << a.session << ": " << m << "\n";
+    std::cerr << "cellalign solve: " << missing.size() << " image(s) of the session missing: bad input\n";
     return kExitBadInput;
   }
   SolveOptions options;

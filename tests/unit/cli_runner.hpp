@@ -13,9 +13,10 @@ struct CliRun {
   std::string out;
 };
 
-inline CliRun run_cli(const std::string& args) {
+// `redirect`: what the shell does with the streams; what reaches the pipe is captured.
+inline CliRun run_cli_redirected(const std::string& args, const char* redirect) {
   CliRun r;
-  FILE* p = popen((std::string(CELLALIGN_CLI) + " " + args + " 2>/dev/null").c_str(), "r");
+  FILE* p = popen((std::string(CELLALIGN_CLI) + " " + args + " " + redirect).c_str(), "r");
   if (!p) return r;
   char buf[4096];
   std::size_t n = 0;
@@ -24,5 +25,11 @@ inline CliRun run_cli(const std::string& args) {
   r.exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
   return r;
 }
+
+inline CliRun run_cli(const std::string& args) { return run_cli_redirected(args, "2>/dev/null"); }
+
+// The same with stderr captured in `out` and stdout discarded: for checking that a message names
+// the files it is about, not its wording.
+inline CliRun run_cli_stderr(const std::string& args) { return run_cli_redirected(args, "2>&1 >/dev/null"); }
 
 }  // namespace cellalign::testing

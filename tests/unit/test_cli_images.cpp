@@ -69,3 +69,31 @@ TEST(CliImages, SolveDetectsImageOnlyObservations) {
   EXPECT_LT(result["rms_px"].get<double>(), 15.0);
   fs::remove_all(dir);
 }
+
+// Images named by the session but not in its folder: bad input (exit 2), every one named, even
+// when the other observations alone could be solved.
+TEST(CliImages, MissingImagesAreBadInputNamingEachFile) {
+  const fs::path dir = fs::temp_directory_path() / ("cellalign_test_missing_images_" + std::to_string(getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  SimulationOptions so;
+  so.seed = 13;
+  so.images_per_point = 2;
+  SimulatedCell cell = simulate_cell(paper_cell_geometry(), so);
+  for (std::size_t k : {2U, 7U}) {
+    cell.session.observations[k].image = "gone_" + std::to_string(k) + ".png";
+    cell.session.observations[k].pixel.reset();
+  }
+  std::ofstream(dir / "session.json") << session_to_json(cell.session).dump(1);
+  const std::string cmd = "solve " + (dir / "session.json").string();
+  const cellalign::testing::CliRun r = cellalign::testing::run_cli_stderr(cmd);
+  EXPECT_EQ(r.exit_code, 2);
+  EXPECT_NE(r.out.find("gone_2.png"), std::string::npos);
+  EXPECT_NE(r.out.find("gone_7.png"), std::string::npos);
+  // With the two observations taken out, the same session solves (exit 0): the images were the cause.
+  cell.session.observations.erase(cell.session.observations.begin() + 7);
+  cell.session.observations.erase(cell.session.observations.begin() + 2);
+  std::ofstream(dir / "session.json") << session_to_json(cell.session).dump(1);
+  EXPECT_EQ(cellalign::testing::run_cli(cmd).exit_code, 0);
+  fs::remove_all(dir);
+}
