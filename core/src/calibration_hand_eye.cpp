@@ -11,6 +11,7 @@
 #include <algorithm>
 #include <array>
 #include <cmath>
+#include <cstdio>
 #include <limits>
 #include <map>
 #include <numeric>
@@ -638,6 +639,97 @@ cv::Mat cv_vec(const Eigen::Vector3d& t) {
 
 }  // namespace
 
+namespace {
+
+double rotation_deg_between(const Transform& a, const Transform& b) {
+  return rad_to_deg(rotation_angle_between(a.linear(), b.linear()));
+}
+
+double median_of(std::vector<double> v) {
+  if (v.empty()) return 0.0;
+  const auto mid = v.begin() + static_cast<std::ptrdiff_t>(v.size() / 2);
+  std::nth_element(v.begin(), mid, v.end());
+  if (v.size() % 2 == 1) return *mid;
+  return (*mid + *std::max_element(v.begin(), mid)) / 2.0;
+}
+
+// The closed forms' consensus. The medoid (the usable method with the least summed distance to
+// the others, rotation and translation each relative to their median, so neither unit dominates)
+// anchors it; the spread is the median distance of the others from the medoid; a method beyond
+// spread_factor times the spread (and the floor) disagrees; the consensus is the mean of the rest.
+// Writes the distances and flags into `methods`, the warnings into `warnings`.
+Transform hand_eye_consensus(std::vector<HandEyeMethodResult>& methods, const HandEyeConsensusOptions& o, double& spread_deg,
+                             double& spread_mm, std::vector<std::string>& warnings) {
+  std::vector<std::size_t> usable;
+  for (std::size_t i = 0; i < methods.size(); ++i)
+    if (methods[i].usable) usable.push_back(i);
+  std::size_t medoid = usable.front();
+  if (usable.size() >= 3) {
+    std::vector<double> all_deg, all_mm;
+    for (std::size_t a : usable)
+      for (std::size_t b : usable)
+        if (a < b) {
+          all_deg.push_back(rotation_deg_between(methods[a].camera_from_flange, methods[b].camera_from_flange));
+          all_mm.push_back((methods[a].camera_from_flange.translation() - methods[b].camera_from_flange.translation()).norm());
+        }
+    const double scale_deg = std::max(median_of(all_deg), 1e-9), scale_mm = std::max(median_of(all_mm), 1e-9);
+    double best = std::numeric_limits<double>::infinity();
+    for (std::size_t a : usable) {
+      double sum = 0;
+      for (std::size_t b : usable)
+        sum += rotation_deg_between(methods[a].camera_from_flange, methods[b].camera_from_flange) / scale_deg +
+               (methods[a].camera_from_flange.translation() - methods[b].camera_from_flange.translation()).norm() / scale_mm;
+      if (sum < best) {
+        best = sum;
+        medoid = a;
+      }
+    }
+  }
+  const Transform& anchor = methods[medoid].camera_from_flange;
+  std::vector<double> from_deg, from_mm;
+  for (std::size_t a : usable) {
+    HandEyeMethodResult& m = methods[a];
+    m.rotation_deg_from_consensus = rotation_deg_between(m.camera_from_flange, anchor);
+    m.translation_mm_from_consensus = (m.camera_from_flange.translation() - anchor.translation()).norm();
+    if (a != medoid) {
+      from_deg.push_back(m.rotation_deg_from_consensus);
+      from_mm.push_back(m.translation_mm_from_consensus);
+    }
+  }
+  spread_deg = median_of(from_deg);
+  spread_mm = median_of(from_mm);
+  const double limit_deg = std::max(o.spread_factor * spread_deg, o.rotation_floor_deg);
+  const double limit_mm = std::max(o.spread_factor * spread_mm, o.translation_floor_mm);
+  Eigen::Matrix3d rotation_sum = Eigen::Matrix3d::Zero();
+  Eigen::Vector3d translation_sum = Eigen::Vector3d::Zero();
+  int agreeing = 0;
+  for (std::size_t a : usable) {
+    HandEyeMethodResult& m = methods[a];
+    // Fewer than three methods have no spread to measure against: none is singled out.
+    m.disagrees = usable.size() >= 3 && (m.rotation_deg_from_consensus > limit_deg || m.translation_mm_from_consensus > limit_mm);
+    if (m.disagrees) continue;
+    rotation_sum += m.camera_from_flange.linear();
+    translation_sum += m.camera_from_flange.translation();
+    ++agreeing;
+  }
+  const Transform consensus = make_transform(nearest_rotation(rotation_sum), translation_sum / static_cast<double>(agreeing));
+  for (std::size_t a : usable) {
+    HandEyeMethodResult& m = methods[a];
+    m.rotation_deg_from_consensus = rotation_deg_between(m.camera_from_flange, consensus);
+    m.translation_mm_from_consensus = (m.camera_from_flange.translation() - consensus.translation()).norm();
+    if (!m.disagrees) continue;
+    char line[320];
+    std::snprintf(line, sizeof line,
+                  "the %s method disagrees with the others by %.3f deg / %.2f mm (their spread: %.3f deg / %.2f mm); "
+                  "left out of the start of the refinement",
+                  m.method.c_str(), m.rotation_deg_from_consensus, m.translation_mm_from_consensus, spread_deg, spread_mm);
+    warnings.emplace_back(line);
+  }
+  return consensus;
+}
+
+}  // namespace
+
 // The body of calibrate_hand_eye_ax_xb; throws what OpenCV or the allocator throw.
 static HandEyeAxXbReport calibrate_hand_eye_ax_xb_unguarded(std::span<const HandEyeStation> stations, const HandEyeAxXbOptions& o) {
   HandEyeAxXbReport out;
@@ -729,17 +821,7 @@ static HandEyeAxXbReport calibrate_hand_eye_ax_xb_unguarded(std::span<const Hand
     }
     return make_transform(nearest_rotation(rs), ts / static_cast<double>(stations.size()));
   };
-  const auto reprojection_ss = [&](const Transform& x, const Transform& b) {
-    double ss = 0;
-    for (std::size_t i = 0; i < stations.size(); ++i)
-      for (std::size_t j = 0; j < model.size(); ++j) {
-        const auto p = project(o.camera, x * stations[i].base_from_flange.inverse() * b * model[j]);
-        ss += p ? (*p - px[i][j]).squaredNorm() : 1e18;
-      }
-    return ss;
-  };
-  double best_ss = std::numeric_limits<double>::infinity();
-  Transform x0 = Transform::Identity();
+  bool any_usable = false;
   for (const auto& [name, method] : methods) {
     HandEyeMethodResult mr;
     mr.method = name;
@@ -755,22 +837,21 @@ static HandEyeAxXbReport calibrate_hand_eye_ax_xb_unguarded(std::span<const Hand
       if (re.allFinite() && te.allFinite()) {
         mr.camera_from_flange = make_transform(nearest_rotation(re), te).inverse();  // OpenCV gives cam2gripper
         mr.usable = true;
-        const double ss = reprojection_ss(mr.camera_from_flange, base_from_board_mean(mr.camera_from_flange));
-        if (ss < best_ss) {
-          best_ss = ss;
-          x0 = mr.camera_from_flange;
-        }
+        any_usable = true;
       }
     } catch (const cv::Exception&) {
       mr.usable = false;
     }
     out.methods.push_back(mr);
   }
-  if (!std::isfinite(best_ss)) {
+  if (!any_usable) {
     rep.status = CalibrationStatus::failed;
     rep.reason = "no hand-eye method gave a usable start";
     return out;
   }
+  const Transform x0 =
+      hand_eye_consensus(out.methods, o.consensus, out.spread_rotation_deg, out.spread_translation_mm, rep.warnings);
+  out.consensus_camera_from_flange = x0;
   const Transform b0 = base_from_board_mean(x0);
   double dx[6] = {0, 0, 0, 0, 0, 0}, db[6] = {0, 0, 0, 0, 0, 0};
   ceres::Problem problem;

@@ -497,7 +497,12 @@ int run_ax_xb(const AxXbArgs& a) {
     for (const HandEyeMethodResult& m : r.methods)
       j["methods"].push_back({{"method", m.method}, {"usable", m.usable}, {"camera_from_flange", matrix_to_json(m.camera_from_flange.matrix())},
                               {"rotation_deg_from_refined", m.rotation_deg_from_refined},
-                              {"translation_mm_from_refined", m.translation_mm_from_refined}});
+                              {"translation_mm_from_refined", m.translation_mm_from_refined},
+                              {"rotation_deg_from_consensus", m.rotation_deg_from_consensus},
+                              {"translation_mm_from_consensus", m.translation_mm_from_consensus},
+                              {"disagrees", m.disagrees}});
+    j["consensus_camera_from_flange"] = matrix_to_json(r.consensus_camera_from_flange.matrix());
+    j["methods_spread"] = {{"rotation_deg", r.spread_rotation_deg}, {"translation_mm", r.spread_translation_mm}};
     j["methods_max_rotation_deg"] = r.methods_max_rotation_deg;
     j["methods_max_translation_mm"] = r.methods_max_translation_mm;
     std::cout << j.dump(2) << "\n";
@@ -509,7 +514,7 @@ int run_ax_xb(const AxXbArgs& a) {
       std::cout << "  " << m.method << ": "
                 << (m.usable ? num(m.rotation_deg_from_refined, 4) + " deg, " + num(m.translation_mm_from_refined, 3) + " mm"
                              : std::string("failed"))
-                << "\n";
+                << (m.disagrees ? "  DISAGREES (not in the start)" : "") << "\n";
     for (std::size_t i = 0; i < stations.size(); ++i)
       std::cout << "  " << station_image[i] << ": RMS " << num(r.station_rms_px[i], 4) << " px\n";
     for (const std::string& w : r.hand_eye.warnings) std::cout << "warning: " << w << "\n";

@@ -641,15 +641,44 @@ TEST(CalibrationHandEyeAxXb, RecoversHandEyeFromSyntheticStations) {
   EXPECT_LT(r.hand_eye.rms_px, 0.2);
   EXPECT_EQ(r.methods.size(), 5u);
   // The closed forms agree with the refinement to a few tenths of a degree and about a millimetre,
-  // except Andreff's linear method, whose translation is poor with base translations of ~1 m.
+  // except Andreff's linear method, whose translation is poor with base translations of ~1 m:
+  // that one, and only that one, is flagged, warned about, and kept out of the start.
+  std::printf("  spread %.4f deg %.3f mm; consensus off the refined by %.4f deg %.3f mm\n", r.spread_rotation_deg,
+              r.spread_translation_mm, rad_to_deg(rotation_angle_between(r.consensus_camera_from_flange.linear(), r.hand_eye.camera_from_flange.linear())),
+              (r.consensus_camera_from_flange.translation() - r.hand_eye.camera_from_flange.translation()).norm());
   for (const auto& m : r.methods) {
     EXPECT_TRUE(m.usable) << m.method;
     EXPECT_LT(m.rotation_deg_from_refined, 0.5) << m.method;
     if (m.method != "Andreff") {
       EXPECT_LT(m.translation_mm_from_refined, 2.0) << m.method;
+      EXPECT_FALSE(m.disagrees) << m.method;
+    } else {
+      EXPECT_GT(m.translation_mm_from_refined, 10.0);
+      EXPECT_TRUE(m.disagrees);
     }
   }
+  EXPECT_EQ(r.hand_eye.warnings.size(), 1u);
+  // The start is the consensus of the four: within their spread of the refined result.
+  EXPECT_LT((r.consensus_camera_from_flange.translation() - r.hand_eye.camera_from_flange.translation()).norm(), 2.0);
   EXPECT_LT((r.base_from_board.translation() - cell.base_from_board.translation()).norm(), 1.0);
+}
+
+// Exact correspondences: the five closed forms agree to far below the floors, none is flagged,
+// and nothing is warned about.
+TEST(CalibrationHandEyeAxXb, AgreeingMethodsRaiseNoWarning) {
+  const AxXbCell cell = ax_xb_cell(8, false);
+  HandEyeAxXbOptions o;
+  o.camera = cell.camera;
+  o.board = cell.board;
+  const HandEyeAxXbReport r = calibrate_hand_eye_ax_xb(ax_xb_stations(cell, 0.0, 9), o);
+  ASSERT_TRUE(r.hand_eye.ok()) << r.hand_eye.reason;
+  for (const auto& m : r.methods) {
+    std::printf("  %-10s %.6f deg %.4f mm from the consensus\n", m.method.c_str(), m.rotation_deg_from_consensus,
+                m.translation_mm_from_consensus);
+    EXPECT_FALSE(m.disagrees) << m.method;
+  }
+  EXPECT_TRUE(r.hand_eye.warnings.empty());
+  EXPECT_LT((r.hand_eye.camera_from_flange.translation() - cell.camera_from_flange.translation()).norm(), 1e-3);
 }
 
 TEST(CalibrationHandEyeAxXb, RefusesDegenerateAndTooFewPoses) {

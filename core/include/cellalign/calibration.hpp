@@ -222,11 +222,21 @@ struct HandEyeStation {
   std::vector<Eigen::Vector2d> points_px;              // board detections, board_points order
 };
 
+// How far the closed forms may scatter about their consensus before one is said to disagree: more
+// than `spread_factor` times the median distance of the methods from their medoid, and more than
+// the floor (so that near-perfect data, where all agree to microns, flags nothing).
+struct HandEyeConsensusOptions {
+  double spread_factor = 3.0;
+  double rotation_floor_deg = 0.05;
+  double translation_floor_mm = 0.5;
+};
+
 struct HandEyeAxXbOptions {
   CameraModel camera;
   BoardModel board;
   int min_stations = 3;
   double min_rotation_deg = 5.0;  // the relative rotations must span at least two axes by this much
+  HandEyeConsensusOptions consensus;
 };
 
 struct HandEyeMethodResult {
@@ -234,8 +244,12 @@ struct HandEyeMethodResult {
   Transform camera_from_flange = Transform::Identity();
   double rotation_deg_from_refined = 0.0;
   double translation_mm_from_refined = 0.0;
+  double rotation_deg_from_consensus = 0.0;
+  double translation_mm_from_consensus = 0.0;
   bool usable = false;
+  bool disagrees = false;  // beyond the methods' spread: left out of the consensus, and a warning
 };
+
 
 struct HandEyeAxXbReport {
   HandEyeReport hand_eye;  // refined camera_from_flange, covariance, residuals (HoleResidual.id = point index)
@@ -243,11 +257,17 @@ struct HandEyeAxXbReport {
   std::vector<HandEyeMethodResult> methods;
   double methods_max_rotation_deg = 0.0;   // largest disagreement of the five with the refined result
   double methods_max_translation_mm = 0.0;
+  // The start of the joint refinement: the mean of the methods that agree (disagrees == false).
+  Transform consensus_camera_from_flange = Transform::Identity();
+  double spread_rotation_deg = 0.0;  // the methods' median distance from their medoid
+  double spread_translation_mm = 0.0;
   std::vector<double> station_rms_px;
 };
 
-// cv::calibrateHandEye with all five methods, then a joint Ceres refinement of camera_from_flange
-// and base_from_board minimizing the reprojection error of every board point in every image.
+// cv::calibrateHandEye with all five methods; their consensus (a method beyond their spread is
+// flagged, warned about and left out); then a joint Ceres refinement of camera_from_flange and
+// base_from_board from the consensus, minimizing the reprojection error of every board point in
+// every image.
 // Never throws (bad_alloc aside).
 HandEyeAxXbReport calibrate_hand_eye_ax_xb(std::span<const HandEyeStation> stations, const HandEyeAxXbOptions& options) noexcept;
 
