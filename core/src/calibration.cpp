@@ -146,6 +146,170 @@ void find_chessboard(const cv::Mat& grey, const BoardModel& board, BoardDetectio
   d.outcome = BoardOutcome::found;
 }
 
+// The image of the board plane's line at infinity, l = H^-T (0, 0, 1), from a homography of the
+// given board points (x, y) to their pixels. Empty when the points do not fix it.
+std::optional<Eigen::Vector3d> vanishing_line(const std::vector<cv::Point2f>& board_xy, const std::vector<cv::Point2f>& px) {
+  if (board_xy.size() < 4) return std::nullopt;
+  const cv::Mat h = cv::findHomography(board_xy, px, 0);
+  if (h.empty()) return std::nullopt;
+  Eigen::Matrix3d he;
+  for (int a = 0; a < 3; ++a)
+    for (int b = 0; b < 3; ++b) he(a, b) = h.at<double>(a, b);
+  const Eigen::Vector3d l = he.inverse().transpose() * Eigen::Vector3d::UnitZ();
+  if (!l.allFinite() || l.norm() == 0.0) return std::nullopt;
+  return l.normalized();
+}
+
+double bilinear(const cv::Mat& g, double u, double v) {
+  const int u0 = static_cast<int>(std::floor(u)), v0 = static_cast<int>(std::floor(v));
+  if (u0 < 0 || v0 < 0 || u0 + 1 >= g.cols || v0 + 1 >= g.rows) return std::nan("");
+  const double fu = u - u0, fv = v - v0;
+  const auto at = [&](int x, int y) { return static_cast<double>(g.at<std::uint8_t>(y, x)); };
+  return (1 - fv) * ((1 - fu) * at(u0, v0) + fu * at(u0 + 1, v0)) + fv * ((1 - fu) * at(u0, v0 + 1) + fu * at(u0 + 1, v0 + 1));
+}
+
+// Edge points of one disc of about `radius_px` around `centre`: on each ray, the edge nearest the
+// steepest grey change between 0.6 and 1.4 radii, placed by area, not by the gradient's peak.
+// Over a window w = +-2.5 px about the peak, a step from grey a to grey b at t_e has
+// integral (f - a) dt = (b - a)(t_end - t_e), so t_e = t_end - integral / (b - a). The peak of a
+// gradient taken from interpolated samples locks to the pixel grid (measured: 0.035 px RMS of
+// the centres on 10 px discs); the area does not, to first order.
+std::vector<Eigen::Vector2d> disc_edge_points(const cv::Mat& g, const Eigen::Vector2d& centre, double radius_px) {
+  constexpr double kStep = 0.25;
+  constexpr int kWindow = 10;  // samples, 2.5 px
+  const int rays = std::clamp(static_cast<int>(2.0 * kPi * radius_px), 64, 720);
+  std::vector<Eigen::Vector2d> edge;
+  std::vector<double> profile;
+  for (int k = 0; k < rays; ++k) {
+    const double angle = 2.0 * kPi * k / rays;
+    const Eigen::Vector2d dir(std::cos(angle), std::sin(angle));
+    profile.clear();
+    const double t0 = 0.6 * radius_px, t1 = 1.4 * radius_px;
+    for (double t = t0; t <= t1; t += kStep) {
+      const Eigen::Vector2d q = centre + t * dir;
+      profile.push_back(bilinear(g, q.x(), q.y()));
+    }
+    const std::size_t n = profile.size();
+    if (n < 2 * kWindow + 3) continue;
+    std::size_t peak = 0;
+    double steepest = 0;
+    for (std::size_t i = kWindow + 1; i + kWindow + 1 < n; ++i) {
+      const double d = std::abs(profile[i + 2] - profile[i - 2]);
+      if (std::isfinite(d) && d > steepest) {
+        steepest = d;
+        peak = i;
+      }
+    }
+    if (peak == 0) continue;
+    const std::size_t lo = peak - kWindow, hi = peak + kWindow;
+    // The plateau greys: three samples at each end of the window.
+    const double a = (profile[lo - 1] + profile[lo] + profile[lo + 1]) / 3.0;
+    const double b = (profile[hi - 1] + profile[hi] + profile[hi + 1]) / 3.0;
+    if (!std::isfinite(a + b) || std::abs(b - a) < 10.0) continue;
+    double area = 0;
+    for (std::size_t i = lo; i < hi; ++i) area += kStep * ((profile[i] + profile[i + 1]) / 2.0 - a);
+    if (!std::isfinite(area)) continue;
+    const double t_end = t0 + static_cast<double>(hi) * kStep;
+    const double t_edge = t_end - area / (b - a);
+    if (t_edge < t0 + static_cast<double>(lo) * kStep || t_edge > t_end) continue;
+    edge.push_back(centre + t_edge * dir);
+  }
+  return edge;
+}
+
+// Conic through the points by algebraic least squares (coordinates centred and scaled for
+// conditioning), as the symmetric matrix C with x^T C x = 0 in pixels. One robust pass drops the
+// points whose algebraic residual, scaled to pixels by the gradient, exceeds 3 x the median.
+std::optional<Eigen::Matrix3d> fit_conic(std::vector<Eigen::Vector2d> pts) {
+  for (int pass = 0; pass < 2; ++pass) {
+    if (pts.size() < 12) return std::nullopt;
+    Eigen::Vector2d mean = Eigen::Vector2d::Zero();
+    for (const auto& p : pts) mean += p;
+    mean /= static_cast<double>(pts.size());
+    double spread = 0;
+    for (const auto& p : pts) spread += (p - mean).norm();
+    spread /= static_cast<double>(pts.size());
+    if (!(spread > 0)) return std::nullopt;
+    Eigen::MatrixXd a(static_cast<Eigen::Index>(pts.size()), 6);
+    for (std::size_t i = 0; i < pts.size(); ++i) {
+      const Eigen::Vector2d q = (pts[i] - mean) / spread;
+      a.row(static_cast<Eigen::Index>(i)) << q.x() * q.x(), q.x() * q.y(), q.y() * q.y(), q.x(), q.y(), 1.0;
+    }
+    const Eigen::JacobiSVD<Eigen::MatrixXd> svd(a, Eigen::ComputeFullV);
+    const Eigen::VectorXd c = svd.matrixV().col(5);
+    Eigen::Matrix3d cn;
+    cn << c(0), c(1) / 2, c(3) / 2, c(1) / 2, c(2), c(4) / 2, c(3) / 2, c(4) / 2, c(5);
+    // Back to pixels: q = T x with T = [1/s 0 -mx/s; 0 1/s -my/s; 0 0 1], so C = T^T Cn T.
+    Eigen::Matrix3d t = Eigen::Matrix3d::Identity();
+    t(0, 0) = t(1, 1) = 1.0 / spread;
+    t(0, 2) = -mean.x() / spread;
+    t(1, 2) = -mean.y() / spread;
+    const Eigen::Matrix3d conic = t.transpose() * cn * t;
+    if (pass == 1) return conic;
+    std::vector<double> r(pts.size());
+    for (std::size_t i = 0; i < pts.size(); ++i) {
+      const Eigen::Vector3d x = pts[i].homogeneous();
+      const Eigen::Vector3d grad = conic * x;
+      r[i] = std::abs(x.dot(grad)) / std::max(2.0 * grad.head<2>().norm(), 1e-300);
+    }
+    std::vector<double> sorted = r;
+    std::nth_element(sorted.begin(), sorted.begin() + static_cast<std::ptrdiff_t>(sorted.size() / 2), sorted.end());
+    const double limit = 3.0 * std::max(sorted[sorted.size() / 2], 0.01);
+    std::vector<Eigen::Vector2d> kept;
+    for (std::size_t i = 0; i < pts.size(); ++i)
+      if (r[i] <= limit) kept.push_back(pts[i]);
+    pts = std::move(kept);
+  }
+  return std::nullopt;
+}
+
+// Each circle of a found grid measured again: edge points on rays at full resolution, a conic
+// fitted to them, and the perspective correction. The image of a circle's centre is not the
+// centre of its image's ellipse but the pole of the plane's vanishing line l with respect to
+// the conic C: c ~ C^-1 l. l comes from a homography of the circle's grid neighbours (within two
+// spacings) to their pixels: the lens' distortion is not known yet (this feeds the intrinsics),
+// and over a neighbourhood it is close to projective, where over the whole board it is not. A
+// circle whose fit fails, or lands far from its blob, keeps the blob centre.
+void refine_circle_centres(const cv::Mat& grey, const BoardModel& board, std::vector<cv::Point2f>& pts, BoardDetection& d) {
+  const std::vector<Eigen::Vector3d> model = board_points(board);
+  // Radius of each disc: the grid's pixel spacing is known, the disc's share of it is not, so the
+  // radius is measured from the blob's own area (dark pixels below the local mid-grey).
+  double spacing_px = 1e9, spacing_mm = 1e9;
+  for (std::size_t a = 0; a < pts.size(); ++a)
+    for (std::size_t b = a + 1; b < pts.size(); ++b) {
+      spacing_px = std::min(spacing_px, static_cast<double>(cv::norm(pts[a] - pts[b])));
+      spacing_mm = std::min(spacing_mm, (model[a] - model[b]).norm());
+    }
+  for (std::size_t i = 0; i < pts.size(); ++i) {
+    const Eigen::Vector2d blob(static_cast<double>(pts[i].x), static_cast<double>(pts[i].y));
+    const int half = static_cast<int>(0.5 * spacing_px);
+    const cv::Rect box = cv::Rect(static_cast<int>(blob.x()) - half, static_cast<int>(blob.y()) - half, 2 * half + 1, 2 * half + 1) &
+                         cv::Rect(0, 0, grey.cols, grey.rows);
+    if (box.width < 8 || box.height < 8) continue;
+    double lo = 0, hi = 0;
+    cv::minMaxLoc(grey(box), &lo, &hi);
+    cv::Mat dark;
+    cv::compare(grey(box), (lo + hi) / 2, dark, cv::CMP_LT);
+    const double radius_px = std::sqrt(cv::countNonZero(dark) / kPi);
+    if (!(radius_px > 3) || radius_px > 0.5 * spacing_px) continue;
+    std::vector<cv::Point2f> near_xy, near_px;
+    for (std::size_t j = 0; j < pts.size(); ++j)
+      if ((model[j] - model[i]).norm() <= 2.01 * spacing_mm) {
+        near_xy.emplace_back(static_cast<float>(model[j].x()), static_cast<float>(model[j].y()));
+        near_px.push_back(pts[j]);
+      }
+    const std::optional<Eigen::Vector3d> line = vanishing_line(near_xy, near_px);
+    const std::optional<Eigen::Matrix3d> conic = fit_conic(disc_edge_points(grey, blob, radius_px));
+    if (!line || !conic) continue;
+    const Eigen::Vector3d ch = conic->fullPivLu().solve(*line);
+    if (!ch.allFinite() || std::abs(ch.z()) < 1e-12) continue;
+    const Eigen::Vector2d c = ch.hnormalized();
+    if ((c - blob).norm() > 0.2 * radius_px + 1.0) continue;  // not this circle
+    pts[i] = cv::Point2f(static_cast<float>(c.x()), static_cast<float>(c.y()));
+    ++d.refined_points;
+  }
+}
+
 void find_circle_grid(const cv::Mat& grey, const BoardModel& board, BoardDetection& d) {
   const cv::Size size(board.cols, board.rows);
   // OpenCV's default blob detector accepts 25 to 5000 px^2: circles of a board filling the
@@ -165,6 +329,7 @@ void find_circle_grid(const cv::Mat& grey, const BoardModel& board, BoardDetecti
     d.reason = "no " + board_name(board) + " found";
     return;
   }
+  refine_circle_centres(grey, board, pts, d);
   d.points_px.reserve(pts.size());
   for (const cv::Point2f& p : pts) d.points_px.emplace_back(static_cast<double>(p.x), static_cast<double>(p.y));
   d.found = true;

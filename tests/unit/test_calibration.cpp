@@ -165,8 +165,10 @@ TEST(CalibrationIntrinsics, RecoversCameraFromRenderedCircleGrids) {
 
 // A circle grid filling the view: circles of about 50 px radius (beyond OpenCV's default blob
 // area limit of 5000 px^2) are found, each centre within 1.5 px of the truth. Not closer: these
-// are blob centroids of circles 100 px across reaching the image corners under k1 = -0.28, where
-// the lens bends the disc and its centroid is not the image of the centre (measured 0.66-0.89 px).
+// are circles 100 px across reaching the image corners under k1 = -0.28, where the lens bends
+// the disc so much over its own width that its image is no conic (worst 0.74 px with the conic
+// fit; the blob centroids were 0.66-0.89 px). Undoing that needs the lens, which is what this
+// calibration is for; the paper camera's discs at 30 degrees are 0.01 px (the test below).
 TEST(CalibrationIntrinsics, LargeCirclesOfABoardFillingTheViewAreFound) {
   const CameraModel cam = small_camera();
   const BoardModel board{BoardKind::circles, 4, 3, 40.0};
@@ -183,11 +185,16 @@ TEST(CalibrationIntrinsics, LargeCirclesOfABoardFillingTheViewAreFound) {
   EXPECT_GT(radius_px, 45.0);
   // A symmetric grid maps onto itself under a half turn, so the finder's order may start at
   // either end (harmless for intrinsics: each view has its own board pose): compared as sets.
+  double worst = 0;
   for (std::size_t i = 0; i < d.points_px.size(); ++i) {
     double nearest = 1e9;
     for (const auto& t : rendered.true_points_px) nearest = std::min(nearest, (d.points_px[i] - t).norm());
-    EXPECT_LT(nearest, 1.5) << "circle " << i;
+    worst = std::max(worst, nearest);
   }
+  std::printf("circles of %.0f px radius filling the view: worst centre %.3f px, %zu of %zu refined\n", radius_px, worst,
+              d.refined_points, d.points_px.size());
+  EXPECT_LT(worst, 1.5);
+  EXPECT_EQ(d.refined_points, d.points_px.size());
 }
 
 // The paper's camera's own frames (2448 x 2050): a whole board is found and refined in the full
@@ -220,6 +227,40 @@ TEST(CalibrationBoards, FullSizeFramesWholePartialAndEmpty) {
     const BoardDetection d = detect_board(f.image.view(), board);
     EXPECT_EQ(d.outcome, BoardOutcome::no_board) << d.reason;
     EXPECT_FALSE(d.found);
+  }
+}
+
+// Circle-grid centres measured by the target detector with the perspective correction, on the
+// paper camera's full-size frames with the board tilted 30 degrees: RMS over the whole grid
+// against the projected true centres at most 0.05 px (blob centroids: 0.2-0.3 px, from the
+// perspective alone, bench_board_detection's table).
+TEST(CalibrationBoards, CircleGridCentresRefinedAtThirtyDegrees) {
+  struct Case {
+    BoardModel board;
+    double tilt_x, tilt_y;
+  };
+  const Case cases[] = {{{BoardKind::circles, 7, 5, 12.0}, 30, 0},
+                        {{BoardKind::circles, 7, 5, 12.0}, 0, -30},
+                        {{BoardKind::acircles, 4, 9, 8.0}, 21, 21}};
+  std::uint64_t seed = 60;
+  for (const Case& c : cases) {
+    const RenderedBoard r = render_board(paper_board_scene(c.board, {4, -3, 400}, c.tilt_x, c.tilt_y, ++seed));
+    ASSERT_TRUE(r.all_in_view);
+    const BoardDetection d = detect_board(r.image.view(), c.board);
+    ASSERT_TRUE(d.found) << d.reason;
+    ASSERT_EQ(d.points_px.size(), r.true_points_px.size());
+    EXPECT_EQ(d.refined_points, d.points_px.size());
+    // A symmetric grid may come in either order (a half turn maps it onto itself).
+    double ss_fwd = 0, ss_rev = 0;
+    const std::size_t n = d.points_px.size();
+    for (std::size_t k = 0; k < n; ++k) {
+      ss_fwd += (d.points_px[k] - r.true_points_px[k]).squaredNorm();
+      ss_rev += (d.points_px[n - 1 - k] - r.true_points_px[k]).squaredNorm();
+    }
+    const double rms = std::sqrt(std::min(ss_fwd, ss_rev) / static_cast<double>(n));
+    std::printf("%s %dx%d tilt %.0f/%.0f deg: centre RMS %.4f px over %zu circles (%zu refined)\n", to_string(c.board.kind),
+                c.board.cols, c.board.rows, c.tilt_x, c.tilt_y, rms, n, d.refined_points);
+    EXPECT_LE(rms, 0.05) << to_string(c.board.kind) << " tilt " << c.tilt_x << "/" << c.tilt_y;
   }
 }
 

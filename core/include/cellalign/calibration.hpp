@@ -62,12 +62,14 @@ struct BoardDetection {
   BoardOutcome outcome = BoardOutcome::no_board;
   std::string reason;                      // why not, one line
   std::vector<Eigen::Vector2d> points_px;  // distorted pixels, board_points order
+  std::size_t refined_points = 0;          // circle grids: centres measured by the target detector
 };
 
 // Chessboards: coarse to fine. OpenCV's finder runs on a copy halved until its long side is at
 // most kBoardCoarseSidePx (with its fast check first), and cornerSubPix refines the corners in
 // the full frame. OpenCV 4.6's finder alone stalls for minutes on a full 2448 x 2050 frame that
-// holds part of a board. Circle grids: OpenCV's grid finder. Never throws.
+// holds part of a board. Circle grids: OpenCV's grid finder orders the blobs, then the project's
+// target detector measures each centre (conic fit with the perspective correction). Never throws.
 inline constexpr int kBoardCoarseSidePx = 800;
 BoardDetection detect_board(const ImageView& image, const BoardModel& board) noexcept;
 
