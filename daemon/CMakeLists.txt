@@ -10,13 +10,15 @@ target_link_libraries(cellalign_daemon PUBLIC cellalign_core spdlog::spdlog Thre
   PRIVATE opencv_core opencv_imgproc opencv_imgcodecs cellalign_warnings)
 target_compile_definitions(cellalign_daemon PRIVATE CELLALIGN_VERSION="${PROJECT_VERSION}")
 
-# The command-line tool. libmodbus: the built-in PLC of `cellalign cell`.
+# The command-line tool. libmodbus: the built-in PLC of `cellalign cell`. OpenSSL's libcrypto: the
+# SHA-256 of each input in a calibration's provenance.
 find_package(PkgConfig REQUIRED)
+find_package(OpenSSL 3 REQUIRED COMPONENTS Crypto)
 pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
 file(GLOB CELLALIGN_CLI_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cellalign/*.cpp)
 add_executable(cellalign ${CELLALIGN_CLI_SOURCES})
 target_link_libraries(cellalign PRIVATE cellalign_daemon cellalign_replay cellalign_core cellalign_sim CLI11::CLI11 spdlog::spdlog
-  opencv_core opencv_imgproc opencv_imgcodecs PkgConfig::MODBUS Threads::Threads cellalign_warnings)
+  opencv_core opencv_imgproc opencv_imgcodecs PkgConfig::MODBUS OpenSSL::Crypto Threads::Threads cellalign_warnings)
 target_compile_definitions(cellalign PRIVATE CELLALIGN_VERSION="${PROJECT_VERSION}")
 
 # cellalignd: the service. It is the one place that wires every driver.

@@ -7,16 +7,19 @@
 
 #include "cellalign/calibration.hpp"
 #include "cellalign/detection.hpp"
+#include "cellalign/provenance.hpp"
 #include "cellalign/session.hpp"
 
 #include <nlohmann/json.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <openssl/evp.h>
 
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
 #include <iostream>
 #include <map>
 #include <sstream>
@@ -115,6 +118,44 @@ CameraModel read_camera(const std::string& file) {
     const std::string what = e.what();
     throw std::runtime_error(what.rfind(file + ":", 0) == 0 ? what : file + ": " + what);
   }
+}
+
+// SHA-256 of a file's bytes, lower-case hex. Throws std::runtime_error naming the file.
+std::string sha256_of_file(const std::string& file) {
+  std::ifstream in(file, std::ios::binary);
+  if (!in) throw std::runtime_error(file + ": cannot open for the provenance digest");
+  const std::unique_ptr<EVP_MD_CTX, decltype(&EVP_MD_CTX_free)> ctx(EVP_MD_CTX_new(), &EVP_MD_CTX_free);
+  if (!ctx || EVP_DigestInit_ex(ctx.get(), EVP_sha256(), nullptr) != 1) throw std::runtime_error("SHA-256 unavailable");
+  std::vector<char> buf(1 << 16);
+  while (in) {
+    in.read(buf.data(), static_cast<std::streamsize>(buf.size()));
+    if (in.gcount() > 0 && EVP_DigestUpdate(ctx.get(), buf.data(), static_cast<std::size_t>(in.gcount())) != 1)
+      throw std::runtime_error("SHA-256 failed");
+  }
+  if (in.bad()) throw std::runtime_error(file + ": read error for the provenance digest");
+  unsigned char md[EVP_MAX_MD_SIZE];
+  unsigned int len = 0;
+  if (EVP_DigestFinal_ex(ctx.get(), md, &len) != 1) throw std::runtime_error("SHA-256 failed");
+  std::string hex;
+  static constexpr char kHex[] = "0123456789abcdef";
+  for (unsigned int i = 0; i < len; ++i) {
+    hex += kHex[md[i] >> 4];
+    hex += kHex[md[i] & 15];
+  }
+  return hex;
+}
+
+// The provenance of a block this run produces: now (UTC), this build, the method, the RMS, and
+// every input file with its digest. Throws std::runtime_error naming an unreadable input.
+nlohmann::json provenance_of(const char* method, double rms_px, const std::vector<std::string>& inputs) {
+  CalibrationProvenance p;
+  p.utc_date = format_utc_date(std::chrono::duration_cast<std::chrono::seconds>(
+                                   std::chrono::system_clock::now().time_since_epoch()).count());
+  p.software_version = std::string("cellalign ") + CELLALIGN_VERSION;
+  p.method = method;
+  p.rms_px = rms_px;
+  for (const std::string& f : inputs) p.inputs.push_back({f, sha256_of_file(f)});
+  return provenance_to_json(p);
 }
 
 void write_block(const std::string& out, const char* key, const nlohmann::json& block) {
@@ -255,17 +296,19 @@ int run_intrinsics(const IntrinsicsArgs& a) {
       return kExitBadInput;
     }
   }
-  if (!a.out.empty()) {
-    try {
-      write_block(a.out, "camera", camera_block(r.camera));
-    } catch (const std::exception& e) {
-      std::cerr << who << ": " << e.what() << "\n";
-      return kExitBadInput;
-    }
+  nlohmann::json block = camera_block(r.camera);
+  try {
+    std::vector<std::string> used;
+    for (const IntrinsicsView& v : views) used.push_back(v.name);
+    block["provenance"] = provenance_of(a.skew ? "zhang+ceres_skew" : "zhang", r.rms_px, used);
+    if (!a.out.empty()) write_block(a.out, "camera", block);
+  } catch (const std::exception& e) {
+    std::cerr << who << ": " << e.what() << "\n";
+    return kExitBadInput;
   }
   if (a.json) {
     nlohmann::json j;
-    j["camera"] = camera_block(r.camera);
+    j["camera"] = block;
     j["rms_px"] = r.rms_px;
     nlohmann::json sd;
     for (std::size_t k = 0; k < kIntrinsicNames.size(); ++k) sd[kIntrinsicNames[k]] = r.stddev[k];
@@ -369,16 +412,20 @@ int run_plate(const PlateArgs& a) {
     std::cerr << who << ": " << reason << " (plate " << a.plate << ")\n";
     return r.status == CalibrationStatus::bad_input ? kExitBadInput : kExitSolveFailed;
   }
-  if (!a.out.empty()) {
-    try {
-      write_block(a.out, "hand_eye", hand_eye_block(r.camera_from_flange));
-    } catch (const std::exception& e) {
-      std::cerr << who << ": " << e.what() << "\n";
-      return kExitBadInput;
-    }
+  nlohmann::json block = hand_eye_block(r.camera_from_flange);
+  try {
+    std::vector<std::string> inputs = a.images;
+    inputs.push_back(a.plate);
+    inputs.push_back(a.camera);
+    block["provenance"] = provenance_of("plate", r.rms_px, inputs);
+    if (!a.out.empty()) write_block(a.out, "hand_eye", block);
+  } catch (const std::exception& e) {
+    std::cerr << who << ": " << e.what() << "\n";
+    return kExitBadInput;
   }
   if (a.json) {
     nlohmann::json j = hand_eye_report_json(r);
+    j["hand_eye"] = block;
     for (auto& res : j["residuals"]) res["image"] = a.images[res["image"].get<std::size_t>()];
     j["leave_one_out"] = nlohmann::json::array();
     for (const LeaveOneOutRow& row : r.leave_one_out)
@@ -479,16 +526,20 @@ int run_ax_xb(const AxXbArgs& a) {
     std::cerr << who << ": " << r.hand_eye.reason << "\n";
     return r.hand_eye.status == CalibrationStatus::bad_input ? kExitBadInput : kExitSolveFailed;
   }
-  if (!a.out.empty()) {
-    try {
-      write_block(a.out, "hand_eye", hand_eye_block(r.hand_eye.camera_from_flange));
-    } catch (const std::exception& e) {
-      std::cerr << who << ": " << e.what() << "\n";
-      return kExitBadInput;
-    }
+  nlohmann::json block = hand_eye_block(r.hand_eye.camera_from_flange);
+  try {
+    std::vector<std::string> inputs = station_image;
+    inputs.push_back(a.poses);
+    inputs.push_back(a.camera);
+    block["provenance"] = provenance_of("ax_xb", r.hand_eye.rms_px, inputs);
+    if (!a.out.empty()) write_block(a.out, "hand_eye", block);
+  } catch (const std::exception& e) {
+    std::cerr << who << ": " << e.what() << "\n";
+    return kExitBadInput;
   }
   if (a.json) {
     nlohmann::json j = hand_eye_report_json(r.hand_eye);
+    j["hand_eye"] = block;
     j.erase("residuals");  // per point of every board: too long; per image below
     j["base_from_board"] = matrix_to_json(r.base_from_board.matrix());
     j["images"] = nlohmann::json::array();

@@ -3,6 +3,7 @@
 #include "cellalign/calibration.hpp"
 #include "cellalign/calibration_targets.hpp"
 #include "cellalign/daemon/files.hpp"
+#include "cellalign/provenance.hpp"
 #include "cellalign/render_scenes.hpp"
 #include "cellalign/session.hpp"
 #include "cli_runner.hpp"
@@ -10,6 +11,7 @@
 #include <gtest/gtest.h>
 #include <nlohmann/json.hpp>
 
+#include <chrono>
 #include <filesystem>
 #include <cstdlib>
 #include <fstream>
@@ -91,8 +93,28 @@ TEST(CliCalibrate, IntrinsicsFromRenderedChessboards) {
   EXPECT_NEAR(c.cy, truth.cy, 3.0);
   EXPECT_LT(j["rms_px"].get<double>(), 0.2);
   EXPECT_EQ(j["views"].size(), 8u);
-  const CameraModel from_file = parse_camera_document(parse_json_text(files::read_file_bounded(dir / "camera.json")));
+  const nlohmann::json written = parse_json_text(files::read_file_bounded(dir / "camera.json"));
+  const CameraModel from_file = parse_camera_document(written);
   EXPECT_EQ(from_file.fx, c.fx);
+  // Provenance: when, what, how well, and every image with its SHA-256 (checked with sha256sum).
+  const CalibrationProvenance prov = parse_provenance(written["camera"]["provenance"], "camera.provenance");
+  const std::optional<std::int64_t> when = parse_utc_date(prov.utc_date);
+  ASSERT_TRUE(when.has_value());
+  const std::int64_t now = std::chrono::duration_cast<std::chrono::seconds>(std::chrono::system_clock::now().time_since_epoch()).count();
+  EXPECT_LE(std::abs(now - *when), 600);
+  EXPECT_EQ(prov.method, "zhang");
+  EXPECT_NEAR(prov.rms_px, j["rms_px"].get<double>(), 1e-12);
+  EXPECT_FALSE(prov.software_version.empty());
+  ASSERT_EQ(prov.inputs.size(), 8u);
+  for (const ProvenanceInput& in : prov.inputs) {
+    FILE* p = popen(("sha256sum " + in.file).c_str(), "r");
+    ASSERT_NE(p, nullptr);
+    char digest[65] = {};
+    ASSERT_EQ(std::fread(digest, 1, 64, p), 64u);
+    pclose(p);
+    EXPECT_EQ(in.sha256, std::string(digest)) << in.file;
+  }
+  EXPECT_EQ(j["camera"]["provenance"], written["camera"]["provenance"]);
   for (int i = 0; i < 8; ++i) EXPECT_TRUE(fs::exists(dir / "ov" / ("board_" + std::to_string(i) + "_overlay.png"))) << i;
   EXPECT_EQ(run_cli(common + args).exit_code, 0);  // the human summary
 
@@ -187,6 +209,12 @@ TEST(CliCalibrate, HandEyeFromRenderedPlateWithTheShippedTable2File) {
   for (const auto& row : j["leave_one_out"]) EXPECT_LT(row["error_px"].get<double>(), 0.2);
   const nlohmann::json written = parse_json_text(files::read_file_bounded(dir / "he.json"));
   EXPECT_EQ(written["hand_eye"], j["hand_eye"]);
+  // Provenance: the image, the plate file and the camera file, each with its digest.
+  const CalibrationProvenance prov = parse_provenance(written["hand_eye"]["provenance"], "hand_eye.provenance");
+  EXPECT_EQ(prov.method, "plate");
+  ASSERT_EQ(prov.inputs.size(), 3u);
+  EXPECT_EQ(prov.inputs[1].file, plate_file);
+  EXPECT_EQ(prov.inputs[2].file, (dir / "camera.json").string());
   // The CSV form of Table 2 works the same (its default target is the same 1 mm disc).
   EXPECT_EQ(run_cli(base + "--plate " + std::string(CELLALIGN_TEST_DATA) + "/calibration/paper_table2_plate.csv " +
                     (dir / "plate.png").string())
@@ -236,6 +264,10 @@ TEST(CliCalibrate, ClassicHandEyeFromRenderedBoardsAndPoses) {
   EXPECT_LT(rad_to_deg(rotation_angle_between(got.linear(), camera_from_flange.linear())), 0.2);
   EXPECT_LT((got.translation() - camera_from_flange.translation()).norm(), 1.0);
   EXPECT_EQ(j["methods"].size(), 5u);
+  const CalibrationProvenance prov = parse_provenance(j["hand_eye"]["provenance"], "hand_eye.provenance");
+  EXPECT_EQ(prov.method, "ax_xb");
+  EXPECT_EQ(prov.inputs.back().file, (dir / "camera.json").string());
+  EXPECT_EQ(prov.inputs[prov.inputs.size() - 2].file, (dir / "poses.json").string());
   // An image without a pose entry is bad input.
   poses["poses"].erase(poses["poses"].begin() + 2);
   write_text(dir / "poses_short.json", poses.dump());
