@@ -1,5 +1,7 @@
 #include "cellalign/job.hpp"
 
+#include <cstdio>
+
 #include <algorithm>
 #include <cmath>
 #include <set>
@@ -73,6 +75,29 @@ Verdict judge_result(const JobResult& r, const Tolerances& t) noexcept {
       r.rejected_observations >= t.warn_rejected)
     return Verdict::warn;
   return Verdict::ok;
+}
+
+std::vector<std::string> calibration_age_warnings(const CalibrationAges& ages, const Tolerances& t) {
+  std::vector<std::string> out;
+  if (!(t.max_calibration_age_days > 0)) return out;
+  const auto check = [&](const char* what, const std::optional<std::int64_t>& days) {
+    char line[200];
+    if (!days)
+      std::snprintf(line, sizeof line, "%s calibration of unknown age (no provenance date), max_calibration_age_days %g", what,
+                    t.max_calibration_age_days);
+    else if (static_cast<double>(*days) > t.max_calibration_age_days)
+      std::snprintf(line, sizeof line, "%s calibration %lld days old, max_calibration_age_days %g", what, static_cast<long long>(*days),
+                    t.max_calibration_age_days);
+    else if (*days < 0)
+      std::snprintf(line, sizeof line, "%s calibration dated %lld days in the future (check the clock)", what,
+                    static_cast<long long>(-*days));
+    else
+      return;
+    out.emplace_back(line);
+  };
+  check("camera", ages.camera_days);
+  check("hand-eye", ages.hand_eye_days);
+  return out;
 }
 
 JobMachine::JobMachine(JobMachineOptions options) noexcept : options_(options) {}

@@ -5,6 +5,7 @@
 // command compares it with the job's result.json and says so.
 #include <chrono>
 #include <algorithm>
+#include <optional>
 #include <filesystem>
 #include <iostream>
 #include <memory>
@@ -20,6 +21,7 @@
 #include "cellalign/replay/replay_camera.hpp"
 #include "cellalign/replay/replay_pose_source.hpp"
 #include "commands.hpp"
+#include "cellalign/provenance.hpp"
 #include "files.hpp"
 
 namespace cellalign::cli {
@@ -39,11 +41,32 @@ class ReplayClock final : public daemon::Clock {
     now_ = t;
     poses_.feed_until(t);
   }
+  // The wall time the recorded SOLVE saw, as far as the result tells it (its calibration ages):
+  // the replay then judges the calibration's age as the cell did.
+  std::int64_t utc_seconds() const noexcept override { return utc_ ? *utc_ : Clock::utc_seconds(); }
+  void set_utc(std::optional<std::int64_t> utc) noexcept { utc_ = utc; }
 
  private:
   replay::ReplayPoseSource& poses_;
   HostTimeNs now_ = 0;
+  std::optional<std::int64_t> utc_;
 };
+
+// A wall time at which the recorded SOLVE's calibration ages come out the same: the first dated
+// block's date plus its age in days. nullopt when the result records no dated calibration.
+std::optional<std::int64_t> recorded_solve_utc(const fs::path& result_file) {
+  try {
+    const json r = parse_json_text(read_file_bounded(result_file));
+    if (!r.contains("calibration_age") || !r["calibration_age"].is_object()) return std::nullopt;
+    for (const char* block : {"camera", "hand_eye"}) {
+      const json& b = r["calibration_age"][block];
+      if (!b.is_object() || !b.contains("utc_date") || !b["utc_date"].is_string() || !b["age_days"].is_number_integer()) continue;
+      if (const auto t = parse_utc_date(b["utc_date"].get<std::string>())) return *t + b["age_days"].get<std::int64_t>() * 86400;
+    }
+  } catch (const std::exception&) {
+  }
+  return std::nullopt;
+}
 
 struct ReplayArgs {
   std::string job;
@@ -144,6 +167,7 @@ int run_replay(const ReplayArgs& a) {
     captures.push_back({{"point", c.point + 1}, {"result", to_string(rc)}, {"identical", same}});
   }
   std::cerr << "\n";
+  clock.set_utc(recorded_solve_utc(job / "result.json"));
   const ResultCode solve_code = command(PlcCommandCode::solve, 0, 0);
   // The command log and the report are written off the worker, as in the daemon: let them
   // finish, so the replay directory holds them (and a temporary one is removed after them).

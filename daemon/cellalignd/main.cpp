@@ -256,6 +256,7 @@ int run(const std::filesystem::path& config_file) {
   setup_logging(config.log_level);
   spdlog::info("cellalignd {} starting, config {} (digest {}), {} locating points, state {}", CELLALIGN_VERSION,
                config_file.string(), config.digest, config.cell.points.size(), config.storage.state_directory.string());
+  spdlog::info("{}", calibration_age_line(config, SteadyClock().utc_seconds()));
 
   // Signals are taken synchronously by this thread only; every other thread inherits the mask.
   sigset_t signals;
@@ -320,6 +321,7 @@ int run(const std::filesystem::path& config_file) {
           return kExitFailure;
         }
         spdlog::info("configuration reloaded (digest {})", service->config().digest);
+        spdlog::info("{}", calibration_age_line(service->config(), SteadyClock().utc_seconds()));
       } catch (const std::exception& e) {
         spdlog::error("reload refused, keeping the running configuration: {}", e.what());
       }

@@ -127,6 +127,27 @@ TEST(Config, MistakesNameFilePathAndValue) {
   j = example();
   j["cell_file"] = "cell.json";  // both cell and cell_file
   EXPECT_EQ(error_path(j), "cell");
+
+  j = example();
+  j["tolerances"]["max_calibration_age_days"] = -3;
+  EXPECT_EQ(error_path(j), "tolerances.max_calibration_age_days");
+
+  j = example();
+  j["cell"]["camera"]["provenance"] = {{"utc_date", "last Tuesday"}};
+  EXPECT_EQ(error_path(j, &message), "cell.camera.provenance.utc_date");
+  EXPECT_NE(message.find("last Tuesday"), std::string::npos);
+}
+
+// The cell's provenance dates are read once, at load; a cell without them has none.
+TEST(Config, CalibrationDatesFromTheCellsProvenance) {
+  json j = example();
+  EXPECT_FALSE(parse_config(j.dump(), "/etc/cellalign/test.json").camera_calibrated_utc.has_value());
+  j["cell"]["camera"]["provenance"] = {{"utc_date", "2026-12-01T08:00:00Z"}, {"method", "zhang"}};
+  j["tolerances"]["max_calibration_age_days"] = 30;
+  const DaemonConfig c = parse_config(j.dump(), "/etc/cellalign/test.json");
+  EXPECT_EQ(c.camera_calibrated_utc, 1796112000);
+  EXPECT_FALSE(c.hand_eye_calibrated_utc.has_value());
+  EXPECT_EQ(c.tolerances.max_calibration_age_days, 30.0);
 }
 
 TEST(Config, GarbageIsRefusedWithTheFile) {

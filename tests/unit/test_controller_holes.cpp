@@ -18,6 +18,7 @@
 
 #include "cellalign/daemon/config.hpp"
 #include "cellalign/daemon/controller.hpp"
+#include "cellalign/provenance.hpp"
 #include "cellalign/daemon/job_store.hpp"
 #include "cellalign/render.hpp"
 #include "cellalign/render_scenes.hpp"
@@ -40,6 +41,19 @@ using cellalign::testing::SelectedFrameCamera;
 
 // The example daemon config with the simulated cell inline: its camera, hand-eye and points,
 // hole targets and, with `normals`, each point's surface normal.
+// The test's wall clock: 2026-12-20T12:00:00Z.
+constexpr std::int64_t kTestUtc = 1797768000;
+
+class DatedClock final : public Clock {
+ public:
+  HostTimeNs now() const noexcept override { return steady_.now(); }
+  void sleep_ms(double ms) noexcept override { steady_.sleep_ms(ms); }
+  std::int64_t utc_seconds() const noexcept override { return kTestUtc; }
+
+ private:
+  SteadyClock steady_;
+};
+
 std::string config_text(const fs::path& state, const HoleCell& h, bool normals) {
   const fs::path dir = fs::path(CELLALIGN_TEST_DATA) / ".." / ".." / "config";
   std::ifstream in(dir / "cellalign.example.json");
@@ -51,6 +65,10 @@ std::string config_text(const fs::path& state, const HoleCell& h, bool normals) 
   if (normals)
     for (std::size_t i = 0; i < cell.points.size(); ++i) cell.points[i].normal = target_normal_in_workpiece(h.sim, i, kHoleTiltDeg);
   json doc = session_to_json(cell);
+  // Provenance as cellalign calibrate writes it: the camera 45 days, the hand-eye 10 days before
+  // the test's wall clock (kTestUtc); the job's session must keep both through hole correction.
+  doc["camera"]["provenance"] = {{"utc_date", format_utc_date(kTestUtc - 45 * 86400 - 3600)}, {"method", "zhang"}};
+  doc["hand_eye"]["provenance"] = {{"utc_date", format_utc_date(kTestUtc - 10 * 86400)}, {"method", "plate"}};
   doc["target"] = {{"kind", "hole"}, {"edge_radii_mm", h.hole.edge_radii_mm}, {"plate_thickness_mm", h.hole.plate_thickness_mm}};
   j.erase("cell_file");
   j["cell"] = doc;
@@ -60,6 +78,7 @@ std::string config_text(const fs::path& state, const HoleCell& h, bool normals) 
   // 12 images predict more than the example's 0.6 mm: the verdict is not what is tested here.
   j["tolerances"]["warn_predicted_error_mm"] = 5.0;
   j["tolerances"]["fail_predicted_error_mm"] = 10.0;
+  j["tolerances"]["max_calibration_age_days"] = 30;
   return j.dump();
 }
 
@@ -101,7 +120,7 @@ class ControllerHoles : public ::testing::TestWithParam<bool> {
   std::unique_ptr<SelectedFrameCamera> camera_;
   std::atomic<std::size_t> selected_{0};
   PoseStore poses_;
-  SteadyClock clock_;
+  DatedClock clock_;
   std::thread feeder_;
   std::atomic<bool> stop_{false};
   std::uint16_t request_ = 0;
@@ -139,8 +158,23 @@ TEST_P(ControllerHoles, SolveCorrectsHoleCentresFromTheFirstSolve) {
   ASSERT_EQ(run(c, PlcCommandCode::solve), ResultCode::ok);
   const fs::path job = store.job_directory(c.current_serial());
   const json result = read_json(job / "result.json");
-  const Session session = parse_session(read_json(job / "session.json"));
+  const json session_doc = read_json(job / "session.json");
+  const Session session = parse_session(session_doc);
   ASSERT_EQ(session.observations.size(), obs.size());
+
+  // The calibration's age: a camera of 45 days past max_calibration_age_days 30 makes the result
+  // WARN with one reason; the ages are in the result and in registers 14 and 15; the provenance
+  // is still in the job's session (rewritten by hole correction with normals).
+  EXPECT_EQ(result["verdict"], "WARN");
+  ASSERT_TRUE(result.contains("warnings"));
+  EXPECT_EQ(result["warnings"].size(), 1u);
+  EXPECT_EQ(result["calibration_age"]["camera"]["age_days"], 45);
+  EXPECT_EQ(result["calibration_age"]["hand_eye"]["age_days"], 10);
+  EXPECT_EQ(result["tolerances"]["max_calibration_age_days"], 30.0);
+  EXPECT_EQ(c.registers(0)[kRegisterCameraCalibrationAge], 45);
+  EXPECT_EQ(c.registers(0)[kRegisterHandEyeCalibrationAge], 10);
+  EXPECT_EQ(session_doc["camera"]["provenance"], config_.cell_template["camera"]["provenance"]);
+  EXPECT_EQ(session_doc["hand_eye"]["provenance"], config_.cell_template["hand_eye"]["provenance"]);
 
   double sum2 = 0;
   for (std::size_t k = 0; k < obs.size(); ++k) {

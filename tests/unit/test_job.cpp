@@ -255,4 +255,17 @@ TEST(JobMachine, Verdicts) {
 }
 
 }  // namespace
+// The calibration's age against max_calibration_age_days: off at 0; past it, unknown, or dated
+// in the future, one reason each.
+TEST(JobVerdict, CalibrationAgeWarnings) {
+  Tolerances t;
+  EXPECT_TRUE(calibration_age_warnings({std::nullopt, 400}, t).empty());  // not checked
+  t.max_calibration_age_days = 30;
+  EXPECT_TRUE(calibration_age_warnings({30, 0}, t).empty());
+  EXPECT_EQ(calibration_age_warnings({31, 0}, t).size(), 1u);
+  EXPECT_EQ(calibration_age_warnings({31, 45}, t).size(), 2u);
+  EXPECT_EQ(calibration_age_warnings({std::nullopt, 2}, t).size(), 1u);
+  EXPECT_EQ(calibration_age_warnings({-2, 2}, t).size(), 1u);
+}
+
 }  // namespace cellalign

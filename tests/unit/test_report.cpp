@@ -374,4 +374,22 @@ TEST(Report, InputsShowCalibrationMetadataDigestAndVersion) {
   EXPECT_NE(r.html.find("<td class=\"l\">test</td>"), std::string::npos);
 }
 
+// A block's provenance shows as its date, its age at the solve, and each input's digest.
+TEST(Report, InputsShowCalibrationProvenanceAndAge) {
+  JobCopy copy("paper_cell_2x6");
+  json session = load(copy.dir() / "session.json");
+  session["camera"]["provenance"] = {{"utc_date", "2026-11-05T09:30:00Z"},
+                                     {"method", "zhang"},
+                                     {"rms_px", 0.081},
+                                     {"inputs", {{{"file", "shot_01.png"}, {"sha256", std::string(64, 'c')}}}}};
+  std::ofstream(copy.dir() / "session.json") << session.dump();
+  json result = load(copy.dir() / "result.json");
+  result["calibration_age"] = {{"camera", {{"utc_date", "2026-11-05T09:30:00Z"}, {"age_days", 44}}}, {"hand_eye", nullptr}};
+  std::ofstream(copy.dir() / "result.json") << result.dump();
+  const AlignmentReport r = cellalign::daemon::make_alignment_report(copy.dir(), fixed_options());
+  EXPECT_NE(r.html.find("2026-11-05T09:30:00Z (44 days"), std::string::npos);
+  EXPECT_NE(r.html.find("shot_01.png (sha256 cccccccccccc"), std::string::npos);
+  EXPECT_NE(r.html.find("RMS 0.081 px"), std::string::npos);
+}
+
 }  // namespace

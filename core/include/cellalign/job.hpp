@@ -97,10 +97,23 @@ struct Tolerances {
   double fail_rms_px = 15.0;
   std::uint16_t warn_rejected = 1;  // that many rejected observations or more: WARN
   std::uint16_t fail_rejected = 4;
+  // A calibration (camera or hand-eye) older than this, or of unknown age, makes an OK result WARN.
+  // 0: not checked.
+  double max_calibration_age_days = 0;
 };
 
 // Verdict of a result against the tolerances.
 Verdict judge_result(const JobResult& result, const Tolerances& tolerances) noexcept;
+
+// Age in whole days of the camera and hand-eye calibrations (nullopt: not recorded).
+struct CalibrationAges {
+  std::optional<std::int64_t> camera_days;
+  std::optional<std::int64_t> hand_eye_days;
+};
+
+// Why the calibration's age makes a result WARN, one line each; empty when it does not (or when
+// max_calibration_age_days is 0). Throws only bad_alloc.
+std::vector<std::string> calibration_age_warnings(const CalibrationAges& ages, const Tolerances& tolerances);
 
 enum class JobOperation : std::uint8_t { none, new_job, capture, solve, abort_job };
 const char* to_string(JobOperation op) noexcept;

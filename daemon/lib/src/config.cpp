@@ -1,4 +1,5 @@
 #include "cellalign/daemon/config.hpp"
+#include "cellalign/provenance.hpp"
 #include "cellalign/daemon/config_reader.hpp"
 #include "cellalign/daemon/files.hpp"
 
@@ -93,6 +94,18 @@ DaemonConfig parse_config(const std::string& text, const std::filesystem::path& 
   if (c.cell.points.empty()) r.fail(ConfigReader::join(cell_prefix, "locating_points"), "expected at least one locating point");
   if (c.cell.points.size() > 0xFFFF) r.fail(ConfigReader::join(cell_prefix, "locating_points"), "more points than a u16 can address");
   if (c.cell.rail) r.fail(ConfigReader::join(cell_prefix, "robot.external_axis"), "a rail is not supported by the daemon yet");
+  // Calibration provenance (optional): its date gives the calibration's age.
+  for (const char* block : {"camera", "hand_eye"}) {
+    const json& b = c.cell_template[block];
+    if (!b.is_object() || !b.contains("provenance")) continue;
+    const std::string path = ConfigReader::join(cell_prefix, (std::string(block) + ".provenance").c_str());
+    try {
+      const CalibrationProvenance p = parse_provenance(b["provenance"], path);
+      (std::string(block) == "camera" ? c.camera_calibrated_utc : c.hand_eye_calibrated_utc) = parse_utc_date(p.utc_date);
+    } catch (const FormatError& e) {
+      throw ConfigError(cell_origin, e.path(), e.what());
+    }
+  }
 
   // Camera link.
   const json& cam = r.object(doc, "", "camera_link", true);
@@ -160,6 +173,7 @@ DaemonConfig parse_config(const std::string& text, const std::filesystem::path& 
   t.fail_rms_px = r.number(tol, "tolerances", "fail_rms_px", t.fail_rms_px, 0, 1000);
   t.warn_rejected = static_cast<std::uint16_t>(r.integer(tol, "tolerances", "warn_rejected", t.warn_rejected, 1, 65535));
   t.fail_rejected = static_cast<std::uint16_t>(r.integer(tol, "tolerances", "fail_rejected", t.fail_rejected, 1, 65535));
+  t.max_calibration_age_days = r.number(tol, "tolerances", "max_calibration_age_days", t.max_calibration_age_days, 0, 36500);
   if (t.fail_predicted_error_mm < t.warn_predicted_error_mm)
     r.fail("tolerances.fail_predicted_error_mm", "expected at least warn_predicted_error_mm");
 

@@ -1,4 +1,5 @@
 #include "cellalign/daemon/controller.hpp"
+#include "cellalign/provenance.hpp"
 
 #include <cerrno>
 #include <chrono>
@@ -32,6 +33,44 @@ HostTimeNs monotonic_now_ns() noexcept {
 }
 
 HostTimeNs SteadyClock::now() const noexcept { return monotonic_now_ns(); }
+
+std::int64_t Clock::utc_seconds() const noexcept {
+  return std::chrono::duration_cast<std::chrono::seconds>(std::chrono::system_clock::now().time_since_epoch()).count();
+}
+
+namespace {
+
+std::optional<std::int64_t> age_days(const std::optional<std::int64_t>& dated, std::int64_t now) noexcept {
+  if (!dated) return std::nullopt;
+  const std::int64_t d = now - *dated;
+  return d >= 0 ? d / 86400 : -((-d + 86399) / 86400);
+}
+
+std::uint16_t age_register(const std::optional<std::int64_t>& days) noexcept {
+  if (!days) return kAgeUnknown;
+  return static_cast<std::uint16_t>(std::clamp<std::int64_t>(*days, 0, kAgeUnknown - 1));
+}
+
+}  // namespace
+
+CalibrationAges calibration_ages(const DaemonConfig& config, std::int64_t now_utc_seconds) noexcept {
+  return {age_days(config.camera_calibrated_utc, now_utc_seconds), age_days(config.hand_eye_calibrated_utc, now_utc_seconds)};
+}
+
+std::string calibration_age_line(const DaemonConfig& config, std::int64_t now_utc_seconds) {
+  const CalibrationAges ages = calibration_ages(config, now_utc_seconds);
+  const auto part = [](const char* what, const std::optional<std::int64_t>& dated, const std::optional<std::int64_t>& days) {
+    if (!dated) return std::string(what) + " not dated (no provenance in the cell file)";
+    return fmt::format("{} {} ({} days)", what, format_utc_date(*dated), *days);
+  };
+  std::string line = "calibration: " + part("camera", config.camera_calibrated_utc, ages.camera_days) + ", " +
+                     part("hand-eye", config.hand_eye_calibrated_utc, ages.hand_eye_days);
+  line += config.tolerances.max_calibration_age_days > 0
+              ? fmt::format("; max_calibration_age_days {}", config.tolerances.max_calibration_age_days)
+              : std::string("; age not checked (max_calibration_age_days 0)");
+  for (const std::string& w : calibration_age_warnings(ages, config.tolerances)) line += "; WARN: " + w;
+  return line;
+}
 
 void SteadyClock::sleep_ms(double ms) noexcept {
   if (ms <= 0) return;
@@ -574,7 +613,17 @@ ResultCode CellController::do_solve(const Pending&, std::string& detail) {
       report = solve_workpiece_pose(problem, config_.solver);
       // The job's session then holds the centres the published result was solved from, so an
       // offline `cellalign solve` of it gives the same answer.
-      const std::string error = store_.write_text(serial, "session.json", session_to_json(session).dump(1)).error;
+      // session_to_json writes the camera and hand-eye models only: what the cell's blocks carry
+      // beyond them (provenance, file names, dates) is copied back from the template.
+      json corrected = session_to_json(session);
+      for (const char* block : {"camera", "hand_eye"}) {
+        const json& from = config_.cell_template[block];
+        if (!from.is_object() || !corrected[block].is_object()) continue;
+        for (auto it = from.begin(); it != from.end(); ++it)
+          if (!corrected[block].contains(it.key()) && it.key() != "camera_from_flange" && it.key() != "flange_from_camera")
+            corrected[block][it.key()] = it.value();
+      }
+      const std::string error = store_.write_text(serial, "session.json", corrected.dump(1)).error;
       if (!error.empty()) {
         detail = "cannot persist the corrected session: " + error;
         std::lock_guard lock(mutex_);
@@ -597,15 +646,30 @@ ResultCode CellController::do_solve(const Pending&, std::string& detail) {
     for (const ObservationResult& o : report.observations) (o.used ? r.used_observations : r.rejected_observations)++;
     r.worst_observation = report.worst_observation >= 0 ? static_cast<std::uint16_t>(report.worst_observation + 1) : 0;
     r.verdict = judge_result(r, config_.tolerances);
+    // A stale calibration, or one of unknown age when a maximum is set, biases every result
+    // silently: an OK result becomes WARN, with the reason (a FAIL stays FAIL).
+    const CalibrationAges ages = calibration_ages(config_, clock_.utc_seconds());
+    const std::vector<std::string> age_warnings = calibration_age_warnings(ages, config_.tolerances);
+    if (!age_warnings.empty() && r.verdict == Verdict::ok) r.verdict = Verdict::warn;
     if (r.verdict == Verdict::fail) code = ResultCode::out_of_tolerance;
     published = r;
     result["verdict"] = to_string(r.verdict);
+    if (!age_warnings.empty()) result["warnings"] = age_warnings;
+    const auto age_json = [](const std::optional<std::int64_t>& dated, const std::optional<std::int64_t>& days) {
+      return dated ? json{{"utc_date", format_utc_date(*dated)}, {"age_days", *days}} : json(nullptr);
+    };
+    // Only when the cell dates a calibration: a result of an undated cell reads as it always did.
+    if (config_.camera_calibrated_utc || config_.hand_eye_calibrated_utc)
+      result["calibration_age"] = {{"camera", age_json(config_.camera_calibrated_utc, ages.camera_days)},
+                                   {"hand_eye", age_json(config_.hand_eye_calibrated_utc, ages.hand_eye_days)}};
     result["tolerances"] = {{"warn_predicted_error_mm", config_.tolerances.warn_predicted_error_mm},
                             {"fail_predicted_error_mm", config_.tolerances.fail_predicted_error_mm},
                             {"warn_rms_px", config_.tolerances.warn_rms_px},
                             {"fail_rms_px", config_.tolerances.fail_rms_px},
                             {"warn_rejected", config_.tolerances.warn_rejected},
                             {"fail_rejected", config_.tolerances.fail_rejected}};
+    if (config_.tolerances.max_calibration_age_days > 0)
+      result["tolerances"]["max_calibration_age_days"] = config_.tolerances.max_calibration_age_days;
   }
   result["job"] = {{"job_number", next.job_number()}, {"serial", serial}, {"config_digest", config_.digest},
                    {"result_code", to_string(code)}};
@@ -737,6 +801,9 @@ PlcStateRegisters CellController::registers(std::uint16_t heartbeat) const noexc
     r = machine_.registers(heartbeat, flags, links_ok, config_.plc.float_word_order);
   }
   r[kRegisterExposureDone] = exposure_done_request_id_.load(std::memory_order_relaxed);
+  const CalibrationAges ages = calibration_ages(config_, clock_.utc_seconds());
+  r[kRegisterCameraCalibrationAge] = age_register(ages.camera_days);
+  r[kRegisterHandEyeCalibrationAge] = age_register(ages.hand_eye_days);
   return r;
 }
 

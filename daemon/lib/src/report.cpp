@@ -4,6 +4,7 @@
 #include "cellalign/daemon/files.hpp"
 #include "cellalign/detection.hpp"
 #include "cellalign/geometry.hpp"
+#include "cellalign/provenance.hpp"
 #include "cellalign/session.hpp"
 #include "cellalign/target_json.hpp"
 
@@ -601,6 +602,32 @@ const char* kStyle =
 
 // ---------------------------------------------------------------------------------------------
 
+namespace {
+
+// One line of the Inputs table for a block's provenance: its date, its age at the job's SOLVE
+// (result.json's calibration_age), the method, the RMS, the version and the inputs; a provenance
+// that does not parse is shown as it is, with the reason.
+std::string provenance_line(const char* block, const json& provenance, const json& age) {
+  try {
+    const CalibrationProvenance p = parse_provenance(provenance, std::string(block) + ".provenance");
+    std::string line = std::string(block) + ": calibrated " + p.utc_date;
+    if (age.is_object() && age.contains("age_days") && age["age_days"].is_number_integer())
+      line += " (" + std::to_string(age["age_days"].get<long long>()) + " days before the solve)";
+    if (!p.method.empty()) line += ", method " + p.method;
+    if (p.rms_px > 0) line += fmt(", RMS %.3f px", p.rms_px);
+    if (!p.software_version.empty()) line += ", by " + p.software_version;
+    if (!p.inputs.empty()) {
+      line += ", from " + std::to_string(p.inputs.size()) + " file(s):";
+      for (const ProvenanceInput& in : p.inputs) line += " " + in.file + " (sha256 " + in.sha256.substr(0, 12) + "...)";
+    }
+    return esc(line);
+  } catch (const std::exception& e) {
+    return esc(std::string(block) + ".provenance: " + provenance.dump() + " (" + e.what() + ")");
+  }
+}
+
+}  // namespace
+
 AlignmentReport make_alignment_report(const fs::path& job, const ReportOptions& options) {
   std::error_code ec;
   if (!fs::is_directory(job, ec)) throw std::runtime_error(job.string() + ": not a job directory");
@@ -988,6 +1015,10 @@ AlignmentReport make_alignment_report(const fs::path& job, const ReportOptions& 
     for (auto it = b.begin(); it != b.end(); ++it) {
       static const char* const model_keys[] = {"width", "height", "fx", "fy", "skew", "cx", "cy", "distortion", "camera_from_flange", "flange_from_camera"};
       if (std::find_if(std::begin(model_keys), std::end(model_keys), [&](const char* m) { return it.key() == m; }) != std::end(model_keys)) continue;
+      if (it.key() == "provenance") {
+        calib += provenance_line(block, *it, member(member(result, "calibration_age"), block)) + "<br>";
+        continue;
+      }
       calib += esc(std::string(block) + "." + it.key() + ": " + (it->is_string() ? it->get<std::string>() : it->dump())) + "<br>";
     }
   }

@@ -83,6 +83,9 @@ struct DaemonConfig {
   nlohmann::json document;          // the whole file as read (each job keeps a copy)
   nlohmann::json cell_template;     // session document, observations []
   Session cell;                     // parsed template
+  // Dates (Unix seconds, UTC) of the cell's camera and hand_eye provenance; nullopt: not recorded.
+  std::optional<std::int64_t> camera_calibrated_utc;
+  std::optional<std::int64_t> hand_eye_calibrated_utc;
   DetectionOptions detection;
   CameraLinkConfig camera;
   RobotLinkConfig robot;

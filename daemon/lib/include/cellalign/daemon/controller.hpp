@@ -39,6 +39,9 @@ class Clock {
   virtual ~Clock() = default;
   virtual HostTimeNs now() const noexcept = 0;
   virtual void sleep_ms(double ms) noexcept = 0;
+  // Wall time, Unix seconds UTC: only for the calibration's age (days), never for intervals.
+  // A replay or a test gives its own.
+  virtual std::int64_t utc_seconds() const noexcept;
 };
 
 class SteadyClock final : public Clock {
@@ -48,6 +51,14 @@ class SteadyClock final : public Clock {
 };
 
 HostTimeNs monotonic_now_ns() noexcept;
+
+// The age in whole days of the cell's calibrations at `now_utc_seconds`, from the provenance
+// dates the config read (nullopt: not recorded; negative: dated in the future).
+CalibrationAges calibration_ages(const DaemonConfig& config, std::int64_t now_utc_seconds) noexcept;
+
+// One log line: each calibration's date and age, or that none is recorded, and the configured
+// maximum. Throws only bad_alloc.
+std::string calibration_age_line(const DaemonConfig& config, std::int64_t now_utc_seconds);
 
 struct ControllerPorts {
   CameraPort* camera = nullptr;
@@ -67,6 +78,12 @@ struct CommandRecord {
 // and pose are held, set before detection and persistence; the robot may move once it equals
 // the request_id the PLC wrote.
 constexpr std::size_t kRegisterExposureDone = 13;
+// State-block extension: the age in whole days of the camera's and the hand-eye's calibration,
+// from the cell's provenance dates; kAgeUnknown when not recorded, 0 when dated in the future,
+// at most 65534.
+constexpr std::size_t kRegisterCameraCalibrationAge = 14;
+constexpr std::size_t kRegisterHandEyeCalibrationAge = 15;
+constexpr std::uint16_t kAgeUnknown = 0xFFFF;
 
 class CellController {
  public:
