@@ -115,6 +115,41 @@ TEST(Solver, MonteCarloAccuracyAndCoverage) {
   EXPECT_GE(static_cast<double>(covered) / total, 0.97);
 }
 
+// Points of interest: the predicted 3-sigma error covers the true error at each of them in at
+// least 98 % of trials. The points are inside the locating points' hull, 300 mm beyond it, and
+// 150 mm off their plane; 6 and 24 images; 2000 trials each.
+TEST(Solver, PointsOfInterestThreeSigmaCoversTheTrueError) {
+  const SimulatedCell first = make_cell(1, 1);
+  Eigen::Vector3d centroid = Eigen::Vector3d::Zero();
+  const SolveProblem shape = solve_problem_from_session(first.session);
+  for (const Eigen::Vector3d& p : shape.points) centroid += p;
+  centroid /= static_cast<double>(shape.points.size());
+  const std::vector<Eigen::Vector3d> pois = {centroid, centroid + Eigen::Vector3d(300, 0, 0), centroid + Eigen::Vector3d(0, 0, 150)};
+  for (int images_per_point : {1, 4}) {
+    SolveOptions o;
+    o.points_of_interest = pois;
+    std::vector<int> covered(pois.size(), 0);
+    constexpr int kTrials = 2000;
+    for (int t = 0; t < kTrials; ++t) {
+      const SimulatedCell cell = make_cell(images_per_point, 5000 + static_cast<std::uint64_t>(t));
+      const SolveProblem problem = solve_problem_from_session(cell.session);
+      const SolveReport r = solve_workpiece_pose(problem, o);
+      ASSERT_TRUE(r.ok()) << r.message;
+      ASSERT_EQ(r.points_of_interest.size(), pois.size());
+      for (std::size_t i = 0; i < pois.size(); ++i) {
+        const double e = (r.base_from_workpiece * pois[i] - cell.base_from_workpiece * pois[i]).norm();
+        covered[i] += e <= r.points_of_interest[i].three_sigma_mm;
+      }
+    }
+    for (std::size_t i = 0; i < pois.size(); ++i) {
+      const double share = static_cast<double>(covered[i]) / kTrials;
+      std::printf("%d images: point of interest %zu: 3 sigma covers the true error in %.1f %% of %d trials\n",
+                  6 * images_per_point, i + 1, 100 * share, kTrials);
+      EXPECT_GE(share, 0.98) << "images per point " << images_per_point << ", poi " << i;
+    }
+  }
+}
+
 TEST(Solver, FlagsSwappedLabelAndOffsetCentre) {
   for (OutlierSpec spec : {OutlierSpec{OutlierSpec::Kind::label_swap, 0, 5}, OutlierSpec{OutlierSpec::Kind::pixel_offset, 30, 9},
                            OutlierSpec{OutlierSpec::Kind::pixel_offset, 100, 17}}) {
