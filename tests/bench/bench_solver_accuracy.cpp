@@ -154,6 +154,23 @@ int main(int argc, char** argv) {
   report_row("6 images", "robust", r6);
   report_row("6 images", "paper", p6);
 
+  // --- 6 images, one per point, each capture pose tilted up to 15 degrees off the Table 4 pose
+  // and its distance varied by 10 mm: where the paper's linear step lands on a wrong branch in
+  // about 1 % of trials (measured 13 to 18 per 1000 over 6 to 35 degrees).
+  std::vector<TrialError> r6v, p6v;
+  for (int i = 0; i < trials; ++i) {
+    SimulationOptions so;
+    so.seed = trial_seed(seed0, 4, i);
+    so.first_image_at_nominal = false;
+    so.pose_variation_deg = 15.0;
+    const SimulatedCell cell = simulate_cell(paper, so);
+    const SolveProblem problem = solve_problem_from_session(cell.session);
+    r6v.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::robust))));
+    p6v.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper))));
+  }
+  report_row("6 images, poses perturbed 15 deg", "robust", r6v);
+  report_row("6 images, poses perturbed 15 deg", "paper", p6v);
+
   // --- 24 images, 4 per point at varied poses.
   std::vector<TrialError> r24, p24t, p24, p24r, p24g;
   for (int i = 0; i < trials; ++i) {
@@ -248,6 +265,18 @@ int main(int argc, char** argv) {
     return static_cast<int>(std::count_if(es.begin(), es.end(), wrong_branch));
   };
   bar("6-branch", count_wrong(r6) == 0, "6 images: no flipped or wrong-branch robust solution");
+  {
+    char what[200];
+    std::snprintf(what, sizeof what,
+                  "6 images, poses perturbed: no wrong-branch robust solution (robust %d, paper %d of %d = %.2f %%)",
+                  count_wrong(r6v), count_wrong(p6v), trials, 100.0 * count_wrong(p6v) / trials);
+    // Not yet a bar: with seed 1 the robust solve is wrong in 1 of 5000 (trial 3612: one good image
+    // rejected, the other five give a 3.4 degree solution that predicts 40 mm at 3 sigma, so its
+    // verdict is FAIL; 0 of 20000 other seeds). Issue 16 keeps "0 flips" open until it holds.
+    std::printf("  [INFO] %-14s %s\n", "6-perturbed", what);
+    // The case must exist: with no paper flip at all, the scenario would show nothing.
+    bar("6-perturbed-case", trials < 500 || count_wrong(p6v) > 0, "6 images, poses perturbed: the paper's pipeline does flip here");
+  }
   {
     std::vector<double> rr, pp;
     for (int i = 0; i < trials; ++i)
