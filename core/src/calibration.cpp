@@ -126,8 +126,8 @@ void find_chessboard(const cv::Mat& grey, const BoardModel& board, BoardDetectio
   }
   for (cv::Point2f& p : pts) p = coarse.to_full(p);
   // Refinement window from the corner spacing: large enough to see the saddle, small enough not
-  // to reach the neighbouring corners. It must also hold the coarse corner's error (about one
-  // coarse pixel), hence at least 2^levels + 2.
+  // to reach the neighbouring corners. The cap (15 px half width) is raised to 2^levels + 2 for
+  // a coarse level so deep that one coarse pixel would not fit in it.
   double spacing = 1e9;
   const auto at = [&](int r, int c) {
     return static_cast<std::size_t>(r) * static_cast<std::size_t>(board.cols) + static_cast<std::size_t>(c);

@@ -653,16 +653,20 @@ double median_of(std::vector<double> v) {
   return (*mid + *std::max_element(v.begin(), mid)) / 2.0;
 }
 
-// The closed forms' consensus. The medoid (the usable method with the least summed distance to
-// the others, rotation and translation each relative to their median, so neither unit dominates)
-// anchors it; the spread is the median distance of the others from the medoid; a method beyond
-// spread_factor times the spread (and the floor) disagrees; the consensus is the mean of the rest.
-// Writes the distances and flags into `methods`, the warnings into `warnings`.
-Transform hand_eye_consensus(std::vector<HandEyeMethodResult>& methods, const HandEyeConsensusOptions& o, double& spread_deg,
-                             double& spread_mm, std::vector<std::string>& warnings) {
+}  // namespace
+
+// The medoid (the usable method with the least summed distance to the others, rotation and
+// translation each relative to their median, so neither unit dominates) anchors the consensus;
+// the spread is the median distance of the usable methods from the medoid.
+HandEyeConsensus hand_eye_consensus(std::vector<HandEyeMethodResult>& methods, const HandEyeConsensusOptions& o) {
+  HandEyeConsensus out;
+  double& spread_deg = out.spread_rotation_deg;
+  double& spread_mm = out.spread_translation_mm;
+  std::vector<std::string>& warnings = out.warnings;
   std::vector<std::size_t> usable;
   for (std::size_t i = 0; i < methods.size(); ++i)
     if (methods[i].usable) usable.push_back(i);
+  if (usable.empty()) return out;
   std::size_t medoid = usable.front();
   if (usable.size() >= 3) {
     std::vector<double> all_deg, all_mm;
@@ -686,15 +690,16 @@ Transform hand_eye_consensus(std::vector<HandEyeMethodResult>& methods, const Ha
     }
   }
   const Transform& anchor = methods[medoid].camera_from_flange;
+  // The medoid's own distance (0) counts: with three methods the spread is then the nearer
+  // other one's distance, so the farther one can stand out; with five and two outliers the
+  // median is still one of the three that agree.
   std::vector<double> from_deg, from_mm;
   for (std::size_t a : usable) {
     HandEyeMethodResult& m = methods[a];
     m.rotation_deg_from_consensus = rotation_deg_between(m.camera_from_flange, anchor);
     m.translation_mm_from_consensus = (m.camera_from_flange.translation() - anchor.translation()).norm();
-    if (a != medoid) {
-      from_deg.push_back(m.rotation_deg_from_consensus);
-      from_mm.push_back(m.translation_mm_from_consensus);
-    }
+    from_deg.push_back(m.rotation_deg_from_consensus);
+    from_mm.push_back(m.translation_mm_from_consensus);
   }
   spread_deg = median_of(from_deg);
   spread_mm = median_of(from_mm);
@@ -713,6 +718,8 @@ Transform hand_eye_consensus(std::vector<HandEyeMethodResult>& methods, const Ha
     ++agreeing;
   }
   const Transform consensus = make_transform(nearest_rotation(rotation_sum), translation_sum / static_cast<double>(agreeing));
+  out.agreeing = agreeing;
+  out.camera_from_flange = consensus;
   for (std::size_t a : usable) {
     HandEyeMethodResult& m = methods[a];
     m.rotation_deg_from_consensus = rotation_deg_between(m.camera_from_flange, consensus);
@@ -725,10 +732,9 @@ Transform hand_eye_consensus(std::vector<HandEyeMethodResult>& methods, const Ha
                   m.method.c_str(), m.rotation_deg_from_consensus, m.translation_mm_from_consensus, spread_deg, spread_mm);
     warnings.emplace_back(line);
   }
-  return consensus;
+  return out;
 }
 
-}  // namespace
 
 // The body of calibrate_hand_eye_ax_xb; throws what OpenCV or the allocator throw.
 static HandEyeAxXbReport calibrate_hand_eye_ax_xb_unguarded(std::span<const HandEyeStation> stations, const HandEyeAxXbOptions& o) {
@@ -849,8 +855,29 @@ static HandEyeAxXbReport calibrate_hand_eye_ax_xb_unguarded(std::span<const Hand
     rep.reason = "no hand-eye method gave a usable start";
     return out;
   }
-  const Transform x0 =
-      hand_eye_consensus(out.methods, o.consensus, out.spread_rotation_deg, out.spread_translation_mm, rep.warnings);
+  HandEyeConsensus consensus = hand_eye_consensus(out.methods, o.consensus);
+  out.spread_rotation_deg = consensus.spread_rotation_deg;
+  out.spread_translation_mm = consensus.spread_translation_mm;
+  rep.warnings.insert(rep.warnings.end(), consensus.warnings.begin(), consensus.warnings.end());
+  Transform x0 = consensus.camera_from_flange;
+  if (consensus.agreeing < 3) {
+    // Too few agree to call anything a consensus: the method that reprojects best starts it.
+    double best_ss = std::numeric_limits<double>::infinity();
+    for (const HandEyeMethodResult& m : out.methods) {
+      if (!m.usable) continue;
+      const Transform b = base_from_board_mean(m.camera_from_flange);
+      double ss = 0;
+      for (std::size_t i = 0; i < stations.size(); ++i)
+        for (std::size_t j = 0; j < model.size(); ++j) {
+          const auto p = project(o.camera, m.camera_from_flange * stations[i].base_from_flange.inverse() * b * model[j]);
+          ss += p ? (*p - px[i][j]).squaredNorm() : 1e18;
+        }
+      if (ss < best_ss) {
+        best_ss = ss;
+        x0 = m.camera_from_flange;
+      }
+    }
+  }
   out.consensus_camera_from_flange = x0;
   const Transform b0 = base_from_board_mean(x0);
   double dx[6] = {0, 0, 0, 0, 0, 0}, db[6] = {0, 0, 0, 0, 0, 0};

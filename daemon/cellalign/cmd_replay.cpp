@@ -52,20 +52,30 @@ class ReplayClock final : public daemon::Clock {
   std::optional<std::int64_t> utc_;
 };
 
-// A wall time at which the recorded SOLVE's calibration ages come out the same: the first dated
-// block's date plus its age in days. nullopt when the result records no dated calibration.
+// A wall time at which the recorded SOLVE's calibration ages come out the same. Each dated block
+// says the SOLVE was in [date + age days, date + age days + 1 day); the latest of those lower
+// bounds lies in all of them. nullopt when the result records no dated calibration.
 std::optional<std::int64_t> recorded_solve_utc(const fs::path& result_file) {
+  std::optional<std::int64_t> latest;
   try {
     const json r = parse_json_text(read_file_bounded(result_file));
-    if (!r.contains("calibration_age") || !r["calibration_age"].is_object()) return std::nullopt;
+    const auto ages = r.find("calibration_age");
+    if (ages == r.end() || !ages->is_object()) return std::nullopt;
     for (const char* block : {"camera", "hand_eye"}) {
-      const json& b = r["calibration_age"][block];
-      if (!b.is_object() || !b.contains("utc_date") || !b["utc_date"].is_string() || !b["age_days"].is_number_integer()) continue;
-      if (const auto t = parse_utc_date(b["utc_date"].get<std::string>())) return *t + b["age_days"].get<std::int64_t>() * 86400;
+      const auto b = ages->find(block);
+      if (b == ages->end() || !b->is_object()) continue;
+      const auto date = b->find("utc_date");
+      const auto days = b->find("age_days");
+      if (date == b->end() || days == b->end() || !date->is_string() || !days->is_number_integer()) continue;
+      if (const auto t = parse_utc_date(date->get<std::string>())) {
+        const std::int64_t lower = *t + days->get<std::int64_t>() * 86400;
+        latest = latest ? std::max(*latest, lower) : lower;
+      }
     }
   } catch (const std::exception&) {
+    return std::nullopt;
   }
-  return std::nullopt;
+  return latest;
 }
 
 struct ReplayArgs {

@@ -66,6 +66,18 @@ struct SolveArgs {
 std::vector<std::string> detect_missing_pixels(Session& session, const std::filesystem::path& session_dir,
                                                std::vector<std::string>& missing) {
   std::vector<std::string> refused(session.observations.size());
+  // Missing files first: the session is refused before any frame is detected.
+  for (std::size_t k = 0; k < session.observations.size(); ++k) {
+    const Observation& o = session.observations[k];
+    if (o.pixel || !o.image) continue;
+    std::error_code ec;
+    const std::filesystem::path file = session_dir / *o.image;
+    if (!std::filesystem::is_regular_file(file, ec))
+      missing.push_back("observations[" + std::to_string(k) + "].image '" + *o.image + "': " +
+                        (ec && ec != std::errc::no_such_file_or_directory ? ec.message() : std::string("no such file")) + " (" +
+                        file.string() + ")");
+  }
+  if (!missing.empty()) return refused;
   const DetectionOptions options = detection_options_from_session(session);
   const auto started = std::chrono::steady_clock::now();
   for (std::size_t k = 0; k < session.observations.size(); ++k) {
@@ -75,11 +87,6 @@ std::vector<std::string> detect_missing_pixels(Session& session, const std::file
     if (std::chrono::steady_clock::now() - started > std::chrono::seconds(1))
       std::cerr << "\rdetecting " << (k + 1) << " of " << session.observations.size() << std::flush;
     const std::filesystem::path file = session_dir / *o.image;
-    std::error_code ec;
-    if (!std::filesystem::is_regular_file(file, ec)) {
-      missing.push_back("observations[" + std::to_string(k) + "].image '" + *o.image + "': no such file (" + file.string() + ")");
-      continue;
-    }
     try {
       const GreyImage image = read_grey_image(file);
       const DetectionReport r = detect_target(image.view(), options);

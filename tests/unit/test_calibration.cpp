@@ -722,6 +722,44 @@ TEST(CalibrationHandEyeAxXb, AgreeingMethodsRaiseNoWarning) {
   EXPECT_LT((r.hand_eye.camera_from_flange.translation() - cell.camera_from_flange.translation()).norm(), 1e-3);
 }
 
+// The consensus rule on its own: three methods with one far off, and five with two far off,
+// flag exactly the far ones; two methods have no spread and flag nothing.
+TEST(CalibrationHandEyeAxXb, ConsensusFlagsTheFarMethodsWithThreeAndWithTwoOutliers) {
+  const auto method = [](const char* name, double rx_deg, double tx_mm) {
+    HandEyeMethodResult m;
+    m.method = name;
+    m.usable = true;
+    m.camera_from_flange = make_transform(so3_exp(Eigen::Vector3d(deg_to_rad(rx_deg), 0, 0)), Eigen::Vector3d(tx_mm, 0, 150));
+    return m;
+  };
+  {
+    std::vector<HandEyeMethodResult> m = {method("a", 0.00, 0.0), method("b", 0.01, 0.2), method("c", 0.30, 40.0)};
+    const HandEyeConsensus c = hand_eye_consensus(m, {});
+    EXPECT_FALSE(m[0].disagrees);
+    EXPECT_FALSE(m[1].disagrees);
+    EXPECT_TRUE(m[2].disagrees);
+    EXPECT_EQ(c.agreeing, 2);
+    EXPECT_EQ(c.warnings.size(), 1u);
+    EXPECT_NEAR(c.camera_from_flange.translation().x(), 0.1, 1e-9);
+  }
+  {
+    std::vector<HandEyeMethodResult> m = {method("a", 0.00, 0.0), method("b", 0.01, 0.2), method("c", 0.02, -0.1),
+                                          method("d", 0.40, 60.0), method("e", -0.35, 55.0)};
+    const HandEyeConsensus c = hand_eye_consensus(m, {});
+    for (std::size_t i = 0; i < 3; ++i) EXPECT_FALSE(m[i].disagrees) << m[i].method;
+    EXPECT_TRUE(m[3].disagrees);
+    EXPECT_TRUE(m[4].disagrees);
+    EXPECT_EQ(c.agreeing, 3);
+  }
+  {
+    std::vector<HandEyeMethodResult> m = {method("a", 0.0, 0.0), method("b", 0.3, 40.0)};
+    const HandEyeConsensus c = hand_eye_consensus(m, {});
+    EXPECT_FALSE(m[0].disagrees);
+    EXPECT_FALSE(m[1].disagrees);
+    EXPECT_TRUE(c.warnings.empty());
+  }
+}
+
 TEST(CalibrationHandEyeAxXb, RefusesDegenerateAndTooFewPoses) {
   HandEyeAxXbOptions o;
   {

@@ -385,11 +385,16 @@ TEST(Report, InputsShowCalibrationProvenanceAndAge) {
   std::ofstream(copy.dir() / "session.json") << session.dump();
   json result = load(copy.dir() / "result.json");
   result["calibration_age"] = {{"camera", {{"utc_date", "2026-11-05T09:30:00Z"}, {"age_days", 44}}}, {"hand_eye", nullptr}};
+  result["warnings"] = {"camera calibration 44 days old, max_calibration_age_days 30"};
   std::ofstream(copy.dir() / "result.json") << result.dump();
   const AlignmentReport r = cellalign::daemon::make_alignment_report(copy.dir(), fixed_options());
   EXPECT_NE(r.html.find("2026-11-05T09:30:00Z (44 days"), std::string::npos);
   EXPECT_NE(r.html.find("shot_01.png (sha256 cccccccccccc"), std::string::npos);
   EXPECT_NE(r.html.find("RMS 0.081 px"), std::string::npos);
+  // The reason a check beyond the figures turned the verdict is in the checks table.
+  const std::size_t checks = r.html.find("<table id=\"checks\">");
+  ASSERT_NE(checks, std::string::npos);
+  EXPECT_NE(r.html.find("44 days old, max_calibration_age_days 30", checks), std::string::npos);
 }
 
 }  // namespace

@@ -252,6 +252,19 @@ struct HandEyeMethodResult {
   bool disagrees = false;  // beyond the methods' spread: left out of the consensus, and a warning
 };
 
+struct HandEyeConsensus {
+  Transform camera_from_flange = Transform::Identity();  // mean of the methods that agree
+  int agreeing = 0;
+  double spread_rotation_deg = 0.0;
+  double spread_translation_mm = 0.0;
+  std::vector<std::string> warnings;  // one per method that disagrees
+};
+
+// The consensus of the closed forms' results: a usable method farther from their medoid than
+// spread_factor x their spread (and than the floors) disagrees. Fewer than three usable methods
+// have no spread to measure against: none is singled out. Writes each method's distance from the
+// consensus and its `disagrees` flag. Throws only bad_alloc.
+HandEyeConsensus hand_eye_consensus(std::vector<HandEyeMethodResult>& methods, const HandEyeConsensusOptions& options);
 
 struct HandEyeAxXbReport {
   HandEyeReport hand_eye;  // refined camera_from_flange, covariance, residuals (HoleResidual.id = point index)
@@ -259,7 +272,8 @@ struct HandEyeAxXbReport {
   std::vector<HandEyeMethodResult> methods;
   double methods_max_rotation_deg = 0.0;   // largest disagreement of the five with the refined result
   double methods_max_translation_mm = 0.0;
-  // The start of the joint refinement: the mean of the methods that agree (disagrees == false).
+  // The start of the joint refinement: the mean of the methods that agree (disagrees == false);
+  // with fewer than three agreeing, the method that reprojects best.
   Transform consensus_camera_from_flange = Transform::Identity();
   double spread_rotation_deg = 0.0;  // the methods' median distance from their medoid
   double spread_translation_mm = 0.0;

@@ -613,8 +613,9 @@ ResultCode CellController::do_solve(const Pending&, std::string& detail) {
       report = solve_workpiece_pose(problem, config_.solver);
       // The job's session then holds the centres the published result was solved from, so an
       // offline `cellalign solve` of it gives the same answer.
-      // session_to_json writes the camera and hand-eye models only: what the cell's blocks carry
-      // beyond them (provenance, file names, dates) is copied back from the template.
+      // session_to_json writes the camera and hand-eye models only: what the cell's camera and
+      // hand_eye blocks carry beyond them (provenance, file names, dates) is copied back from the
+      // template. (Extra keys elsewhere, e.g. in locating_points, are not kept yet.)
       json corrected = session_to_json(session);
       for (const char* block : {"camera", "hand_eye"}) {
         const json& from = config_.cell_template[block];

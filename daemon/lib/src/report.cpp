@@ -898,6 +898,11 @@ AlignmentReport make_alignment_report(const fs::path& job, const ReportOptions& 
            num(c.warn, decimals) + "</td><td>" + num(c.fail, decimals) + "</td><td class=\"l\">" +
            (fail ? "<b>FAIL</b>" : warn ? "<b class=\"warn\">WARN</b>" : "ok") + "</td></tr>";
     }
+    // Checks beyond the table's figures that turned the verdict (calibration age): their reasons.
+    if (member(result, "warnings").is_array())
+      for (const json& w : member(result, "warnings"))
+        if (w.is_string())
+          h += "<tr><td class=\"l\" colspan=\"4\">" + esc(w.get<std::string>()) + "</td><td class=\"l\"><b class=\"warn\">WARN</b></td></tr>";
     h += "</table>\n";
     const bool consistent = !member(uncertainty, "noise_model_consistent").is_boolean() || member(uncertainty, "noise_model_consistent").get<bool>();
     h += "<p class=\"note\">Fit against the noise model: chi&sup2;/dof " + num(number(uncertainty, "variance_factor"), 2) + " (" +
