@@ -185,8 +185,9 @@ std::vector<Eigen::Vector2d> disc_edge_points(const cv::Mat& g, const Eigen::Vec
     const Eigen::Vector2d dir(std::cos(angle), std::sin(angle));
     profile.clear();
     const double t0 = 0.6 * radius_px, t1 = 1.4 * radius_px;
-    for (double t = t0; t <= t1; t += kStep) {
-      const Eigen::Vector2d q = centre + t * dir;
+    const int samples = static_cast<int>(std::floor((t1 - t0) / kStep)) + 1;
+    for (int i = 0; i < samples; ++i) {
+      const Eigen::Vector2d q = centre + (t0 + i * kStep) * dir;
       profile.push_back(bilinear(g, q.x(), q.y()));
     }
     const std::size_t n = profile.size();
