@@ -17,6 +17,8 @@
 #include <time.h>
 #include <unistd.h>
 
+#include <algorithm>
+#include <array>
 #include <atomic>
 #include <cerrno>
 #include <charconv>
@@ -51,6 +53,49 @@ std::int64_t monotonic_ns() {
   clock_gettime(CLOCK_MONOTONIC, &ts);
   return static_cast<std::int64_t>(ts.tv_sec) * 1'000'000'000 + ts.tv_nsec;
 }
+
+// A mutex with priority inheritance: the cycle thread (SCHED_FIFO) shares state with the
+// command thread (SCHED_OTHER). With a plain mutex, a command thread preempted while holding it
+// on a loaded machine holds the controller's cycle for a whole time slice, and the test would
+// blame the sensor for the controller's own lateness.
+class PiMutex {
+ public:
+  PiMutex() {
+    pthread_mutexattr_t attr;
+    pthread_mutexattr_init(&attr);
+    pthread_mutexattr_setprotocol(&attr, PTHREAD_PRIO_INHERIT);
+    pthread_mutex_init(&m_, &attr);
+    pthread_mutexattr_destroy(&attr);
+  }
+  ~PiMutex() { pthread_mutex_destroy(&m_); }
+  PiMutex(const PiMutex&) = delete;
+  PiMutex& operator=(const PiMutex&) = delete;
+  void lock() noexcept { pthread_mutex_lock(&m_); }
+  void unlock() noexcept { pthread_mutex_unlock(&m_); }
+
+ private:
+  pthread_mutex_t m_;
+};
+
+// Times (CLOCK_MONOTONIC, ns) of the first kCapacity events of one kind, for the statistics:
+// a test lines them up with what else the machine did at that moment.
+class EventTimes {
+ public:
+  static constexpr std::size_t kCapacity = 2048;
+  void add(std::int64_t t_ns) noexcept {
+    if (count_ < kCapacity) times_[count_] = t_ns;
+    ++count_;
+  }
+  nlohmann::json to_json_ms() const {
+    nlohmann::json a = nlohmann::json::array();
+    for (std::size_t i = 0; i < std::min(count_, kCapacity); ++i) a.push_back(static_cast<double>(times_[i]) * 1e-6);
+    return a;
+  }
+
+ private:
+  std::array<std::int64_t, kCapacity> times_{};
+  std::size_t count_ = 0;
+};
 
 timespec to_timespec(std::int64_t ns) {
   timespec ts{};
@@ -334,6 +379,10 @@ class Robot {
       if (now - deadline > cycle) {  // descheduled for whole cycles: the IPO clock moved on
         const std::int64_t missed = (now - deadline) / cycle;
         overruns_.fetch_add(static_cast<std::uint64_t>(missed));
+        {
+          std::lock_guard lock(mutex_);
+          overrun_at_.add(now);
+        }
         deadline += missed * cycle;
         ipoc += static_cast<std::uint64_t>(missed * options_.cycle_ms);
       }
@@ -355,6 +404,10 @@ class Robot {
     j["max_consecutive_timeouts"] = max_consecutive_;
     j["stopped_by_timeout"] = stopped_by_timeout_.load();
     j["overruns"] = overruns_.load();
+    // When each timeout's cycle ended and when the controller itself woke whole cycles late
+    // (CLOCK_MONOTONIC, ms; the first EventTimes::kCapacity of each).
+    j["timeout_at_ms"] = timeout_at_.to_json_ms();
+    j["overrun_at_ms"] = overrun_at_.to_json_ms();
     j["moves"] = segments_;
     j["arrived"] = arrived_.load();
     j["rtt_us"] = {{"p50", rtt_.quantile(0.5)}, {"p99", rtt_.quantile(0.99)}, {"p999", rtt_.quantile(0.999)},
@@ -428,6 +481,7 @@ class Robot {
       return;
     }
     ++timeouts_;
+    timeout_at_.add(deadline);
     ++consecutive_;
     max_consecutive_ = std::max(max_consecutive_, consecutive_);
     // The controller stops RSI after the configured number of successive late packets.
@@ -469,7 +523,7 @@ class Robot {
 
   Options options_;
   int fd_ = -1;
-  std::mutex mutex_;
+  PiMutex mutex_;
   std::deque<Segment> queue_;
   std::uint64_t segments_ = 0;
   Pose current_;
@@ -486,6 +540,7 @@ class Robot {
   std::uint64_t on_time_ = 0, late_ = 0, timeouts_ = 0, mismatches_ = 0, malformed_ = 0;
   std::uint64_t consecutive_ = 0, max_consecutive_ = 0;
   RttHistogram rtt_;
+  EventTimes timeout_at_, overrun_at_;
 };
 
 void say(const std::string& line) {
