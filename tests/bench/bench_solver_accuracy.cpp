@@ -11,6 +11,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <string>
+#include <utility>
 #include <vector>
 
 using namespace cellalign;
@@ -141,33 +142,32 @@ int main(int argc, char** argv) {
                 points ? 100.0 * covered / points : 0.0);
   };
 
+  // Robust and paper solves of `trials` simulated 6-image cells drawn with `so` (its seed set per
+  // trial from seed stream `stream`).
+  const auto six_image_trials = [&](int stream, SimulationOptions so) {
+    std::pair<std::vector<TrialError>, std::vector<TrialError>> robust_paper;
+    for (int i = 0; i < trials; ++i) {
+      so.seed = trial_seed(seed0, stream, i);
+      const SimulatedCell cell = simulate_cell(paper, so);
+      const SolveProblem problem = solve_problem_from_session(cell.session);
+      robust_paper.first.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::robust))));
+      robust_paper.second.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper))));
+    }
+    return robust_paper;
+  };
+
   // --- 6 images, one per point at the Table 4 poses.
-  std::vector<TrialError> r6, p6;
-  for (int i = 0; i < trials; ++i) {
-    SimulationOptions so;
-    so.seed = trial_seed(seed0, 0, i);
-    const SimulatedCell cell = simulate_cell(paper, so);
-    const SolveProblem problem = solve_problem_from_session(cell.session);
-    r6.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::robust))));
-    p6.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper))));
-  }
+  auto [r6, p6] = six_image_trials(0, SimulationOptions{});
   report_row("6 images", "robust", r6);
   report_row("6 images", "paper", p6);
 
   // --- 6 images, one per point, each capture pose tilted up to 15 degrees off the Table 4 pose
   // and its distance varied by 10 mm: where the paper's linear step lands on a wrong branch in
   // about 1 % of trials (measured 13 to 18 per 1000 over 6 to 35 degrees).
-  std::vector<TrialError> r6v, p6v;
-  for (int i = 0; i < trials; ++i) {
-    SimulationOptions so;
-    so.seed = trial_seed(seed0, 4, i);
-    so.first_image_at_nominal = false;
-    so.pose_variation_deg = 15.0;
-    const SimulatedCell cell = simulate_cell(paper, so);
-    const SolveProblem problem = solve_problem_from_session(cell.session);
-    r6v.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::robust))));
-    p6v.push_back(evaluate(cell, problem, solve_workpiece_pose(problem, options_for(SolveMethod::paper))));
-  }
+  SimulationOptions perturbed;
+  perturbed.first_image_at_nominal = false;
+  perturbed.pose_variation_deg = 15.0;
+  auto [r6v, p6v] = six_image_trials(4, perturbed);
   report_row("6 images, poses perturbed 15 deg", "robust", r6v);
   report_row("6 images, poses perturbed 15 deg", "paper", p6v);
 
