@@ -3,7 +3,12 @@
 // frames, false detections on frames with distractors only, and the median time per full frame.
 //
 // Usage: bench_detection [--per-bin N=8] [--distractors N=100] [--repeats N=1] [--normal-error-deg D=2]
-//                        [--kinds ring,hole] [--good N=0] [--pairs N=0] [--verbose (one line per frame)]
+//                        [--kinds ring,hole] [--good N=0] [--pairs N=0] [--no-baselines]
+//                        [--verbose (one line per frame; holes also with the exact normal)]
+// Bars (exit 1 when one fails, the list printed at the end): in each tilt bin, ring RMS <= 0.02
+// px, hole RMS <= 0.04 px, no good target refused, per-axis RMS over the mean reported sigma
+// within 0.67..1.5; 0 false detections as a ring and as a hole on the distractor frames.
+// --no-baselines skips the OpenCV baselines and our uncorrected centre (their columns show -).
 // --pairs N: N frames of each kind with a second target of the same kind in view, 8 to 30 mm
 // away on the plate (a second hole is a dark disc of the hole's size, without a bore wall):
 // every one should be refused as several_targets.
@@ -28,6 +33,7 @@
 #include <cstdlib>
 #include <random>
 #include <string>
+#include <utility>
 #include <vector>
 
 using namespace cellalign;
@@ -35,13 +41,17 @@ using namespace cellalign;
 namespace {
 
 struct Acc {
-  double sum2 = 0, max = 0;
+  double sum2 = 0, max = 0, sigma_sum = 0;
   int n = 0, missed = 0;
-  void add(double e) {
+  void add(double e, double sigma = 0) {
     sum2 += e * e;
     max = std::max(max, e);
+    sigma_sum += sigma;
     ++n;
   }
+  double rms() const { return n ? std::sqrt(sum2 / n) : 0.0; }
+  // Per-axis RMS error over the mean reported sigma (sigma_px is per axis): 1 when honest.
+  double sigma_ratio() const { return n && sigma_sum > 0 ? std::sqrt(sum2 / (2.0 * n)) / (sigma_sum / n) : 0.0; }
   std::string str() const {
     char b[96];
     if (n == 0)
@@ -211,10 +221,87 @@ void add_text(RenderScene& scene, const std::string& text, Eigen::Vector2d origi
   }
 }
 
+
+// The detector's bars (issue 16): each bin of each kind, and the distractor sets.
+constexpr double kRingRmsBarPx = 0.02;
+constexpr double kHoleRmsBarPx = 0.04;
+constexpr double kSigmaRatioLow = 0.67;
+constexpr double kSigmaRatioHigh = 1.5;
+
+// Pass/fail lines printed after the tables; the exit status is 1 when one failed.
+struct Bars {
+  std::vector<std::pair<bool, std::string>> lines;
+  void add(bool pass, const std::string& what) { lines.emplace_back(pass, what); }
+  int report() const {
+    int failed = 0;
+    std::printf("\nBars:\n");
+    for (const auto& [pass, what] : lines) {
+      std::printf("  [%s] %s\n", pass ? "PASS" : "FAIL", what.c_str());
+      failed += pass ? 0 : 1;
+    }
+    std::printf("%d of %zu bars failed\n", failed, lines.size());
+    return failed == 0 ? 0 : 1;
+  }
+};
+
+struct FalseDetections {
+  int ours = 0, contour = 0, blob = 0;
+};
+
+// Frames with no target and distractors only, looked for as a ring (ring = true) or a hole: 4
+// discs too small or too large, 3 scratches, one or two lines of part-marking text.
+FalseDetections false_detections(bool ring, int frames, bool baselines, std::mt19937_64& rng) {
+  std::uniform_real_distribution<double> U(0, 1);
+  FalseDetections out;
+  for (int i = 0; i < frames; ++i) {
+    const double tilt = 15 * U(rng), rotation = 360 * U(rng);
+    const auto seed = static_cast<std::uint64_t>((ring ? 6000 : 5000) + i);
+    RenderScene scene = ring ? paper_ring_scene(220, tilt, rotation, Eigen::Vector2d(1200, 1000), seed)
+                             : paper_hole_scene(220, tilt, rotation, Eigen::Vector2d(1200, 1000), seed);
+    scene.draw_target = false;
+    for (int k = 0; k < 4; ++k) {
+      RenderScene::Circle ci;
+      ci.x = -25 + 50 * U(rng);
+      ci.y = -20 + 40 * U(rng);
+      ci.radius = U(rng) < 0.5 ? 1.0 + 0.6 * U(rng) : 3.6 + 2 * U(rng);  // too small or too large
+      ci.grey = U(rng) < 0.5 ? 40 : 220;
+      scene.distractor_circles.push_back(ci);
+    }
+    for (int k = 0; k < 3; ++k) {
+      RenderScene::Scratch sc;
+      sc.x0 = -30 + 60 * U(rng);
+      sc.y0 = -25 + 50 * U(rng);
+      sc.x1 = sc.x0 + 20 * (U(rng) - 0.5);
+      sc.y1 = sc.y0 + 20 * (U(rng) - 0.5);
+      sc.width = 0.05 + 0.3 * U(rng);
+      scene.scratches.push_back(sc);
+    }
+    // Part markings: one or two lines of text, 2 to 8 mm high (an O as large as the hole), dark
+    // ink or light etching, any orientation.
+    static const char* const kMarkings[] = {"P/N A320-5741", "LOT 0815", "SN 20461 RH", "D8-1073 O", "HOLE 05", "X-TRA 7"};
+    const int lines = 1 + static_cast<int>(2 * U(rng));
+    for (int k = 0; k < lines; ++k) {
+      const std::string text = kMarkings[static_cast<std::size_t>(6 * U(rng)) % 6];
+      add_text(scene, text, Eigen::Vector2d(-30 + 40 * U(rng), -22 + 44 * U(rng)), 2 + 6 * U(rng), 2 * 3.14159265358979 * U(rng),
+               0.15 + 0.45 * U(rng), U(rng) < 0.7 ? 40 : 220);
+    }
+    const RenderedFrame f = render_frame(scene);
+    DetectionOptions o;
+    o.camera = scene.camera;
+    o.target = scene.target;
+    if (detect_target(f.image.view(), o).ok()) ++out.ours;
+    if (!baselines) continue;
+    const double expected_r = scene.camera.fx * scene.target.edge_radii_mm[0] / 220.0;
+    if (baseline_contour(f.image, expected_r)) ++out.contour;
+    if (baseline_blob(f.image, expected_r)) ++out.blob;
+  }
+  return out;
+}
+
 int main(int argc, char** argv) {
   int per_bin = 8, distractor_frames = 100, repeats = 1, good_frames = 0, pair_frames = 0;
   double normal_error_deg = 2.0;
-  bool rings = true, holes = true, verbose = false;
+  bool rings = true, holes = true, verbose = false, baselines = true;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     const bool has = i + 1 < argc;
@@ -225,13 +312,14 @@ int main(int argc, char** argv) {
     else if (a == "--pairs" && has) pair_frames = std::max(0, std::atoi(argv[++i]));
     else if (a == "--normal-error-deg" && has) normal_error_deg = std::atof(argv[++i]);
     else if (a == "--verbose") verbose = true;
+    else if (a == "--no-baselines") baselines = false;
     else if (a == "--kinds" && has) {
       const std::string k = argv[++i];
       rings = k.find("ring") != std::string::npos;
       holes = k.find("hole") != std::string::npos;
     } else {
       std::fprintf(stderr, "usage: bench_detection [--per-bin N=8] [--distractors N=100] [--repeats N=1] "
-                           "[--normal-error-deg D=2] [--kinds ring,hole] [--good N=0] [--pairs N=0] [--verbose]\n");
+                           "[--normal-error-deg D=2] [--kinds ring,hole] [--good N=0] [--pairs N=0] [--no-baselines] [--verbose]\n");
       return 2;
     }
   }
@@ -240,8 +328,9 @@ int main(int argc, char** argv) {
   std::vector<double> times;
   std::printf("Centre error in px (RMS, max, misses) on rendered frames, %d per bin, blur 0.5..2 px, noise 0..5 grey\n",
               per_bin);
-  std::printf("%-5s %-8s | %-23s | %-23s | %-23s | %-23s\n", "kind", "tilt", "ours", "ours, no correction",
+  std::printf("%-5s %-8s | %-23s | %-6s | %-23s | %-23s | %-23s\n", "kind", "tilt", "ours", "sigma", "ours, no correction",
               "contour + fitEllipse", "SimpleBlobDetector");
+  Bars bars;
   for (int kind = 0; kind < 2; ++kind) {
     if ((kind == 0 && !rings) || (kind == 1 && !holes)) continue;
     for (int bin = 0; bin < 3; ++bin) {
@@ -269,11 +358,20 @@ int main(int argc, char** argv) {
           best = std::min(best, now_ms() - t0);
         }
         times.push_back(best);
-        if (r.ok()) ours.add((r.targets[0].centre_px - f.true_centre_px).norm()); else ++ours.missed;
-        if (verbose && r.ok())
-          std::printf("  %s tilt %.1f at %.0f,%.0f blur %.2f noise %.1f: error %.4f px, sigma %.4f px, %zu edge points\n", kind == 0 ? "ring" : "hole", tilt, c.x(), c.y(),
+        if (r.ok()) ours.add((r.targets[0].centre_px - f.true_centre_px).norm(), r.targets[0].sigma_px); else ++ours.missed;
+        if (verbose && r.ok()) {
+          std::printf("  %s tilt %.1f at %.0f,%.0f blur %.2f noise %.1f: error %.4f px, sigma %.4f px, %zu edge points", kind == 0 ? "ring" : "hole", tilt, c.x(), c.y(),
                       scene.blur_sigma_px, scene.noise_grey, (r.targets[0].centre_px - f.true_centre_px).norm(), r.targets[0].sigma_px,
                       r.targets[0].edge_points_px.size());
+          if (kind == 1) {  // beside it, the same frame with the exact plane normal
+            DetectionOptions exact = o;
+            exact.plane_normal_camera = plane_normal_in_camera(scene);
+            const DetectionReport re = detect_target(f.image.view(), exact);
+            if (re.ok()) std::printf("; exact normal: error %.4f px, sigma %.4f px", (re.targets[0].centre_px - f.true_centre_px).norm(), re.targets[0].sigma_px);
+          }
+          std::printf("\n");
+        }
+        if (!baselines) continue;
         o.plane_normal_camera.reset();
         if (kind == 0) o.target.edge_radii_mm = {o.target.edge_radii_mm[0]};  // one edge: no ring correction
         const DetectionReport r0 = detect_target(f.image.view(), o);
@@ -286,8 +384,16 @@ int main(int argc, char** argv) {
       }
       char tilt_s[16];
       std::snprintf(tilt_s, sizeof tilt_s, "%d-%d", 10 * bin, 10 * bin + 10);
-      std::printf("%-5s %-8s | %s | %s | %s | %s\n", kind == 0 ? "ring" : "hole", tilt_s, ours.str().c_str(), raw.str().c_str(),
-                  cont.str().c_str(), base.str().c_str());
+      std::printf("%-5s %-8s | %s | %6.2f | %s | %s | %s\n", kind == 0 ? "ring" : "hole", tilt_s, ours.str().c_str(), ours.sigma_ratio(),
+                  raw.str().c_str(), cont.str().c_str(), base.str().c_str());
+      const std::string what = std::string(kind == 0 ? "ring" : "hole") + " " + tilt_s + " deg";
+      const double rms_bar = kind == 0 ? kRingRmsBarPx : kHoleRmsBarPx;
+      char b[160];
+      std::snprintf(b, sizeof b, "%s: RMS %.4f px <= %.2f px, no good target refused (%d)", what.c_str(), ours.rms(), rms_bar, ours.missed);
+      bars.add(ours.n > 0 && ours.rms() <= rms_bar && ours.missed == 0, b);
+      std::snprintf(b, sizeof b, "%s: per-axis RMS / mean sigma %.2f in %.2f..%.2f", what.c_str(), ours.sigma_ratio(), kSigmaRatioLow,
+                    kSigmaRatioHigh);
+      bars.add(ours.sigma_ratio() >= kSigmaRatioLow && ours.sigma_ratio() <= kSigmaRatioHigh, b);
     }
   }
   // Refusals of good targets over the whole accepted range (a refusal costs the operator a
@@ -379,51 +485,22 @@ int main(int argc, char** argv) {
   }
 
   // False detections: no target, distractors (scratches, rivet discs, holes of the wrong size,
-  // part-marking text).
-  int false_ours = 0, false_cont = 0, false_base = 0;
-  for (int i = 0; i < distractor_frames; ++i) {
-    RenderScene scene = paper_hole_scene(220, 15 * U(rng), 360 * U(rng), Eigen::Vector2d(1200, 1000),
-                                         static_cast<std::uint64_t>(5000 + i));
-    scene.draw_target = false;
-    for (int k = 0; k < 4; ++k) {
-      RenderScene::Circle ci;
-      ci.x = -25 + 50 * U(rng);
-      ci.y = -20 + 40 * U(rng);
-      ci.radius = U(rng) < 0.5 ? 1.0 + 0.6 * U(rng) : 3.6 + 2 * U(rng);  // too small or too large
-      ci.grey = U(rng) < 0.5 ? 40 : 220;
-      scene.distractor_circles.push_back(ci);
-    }
-    for (int k = 0; k < 3; ++k) {
-      RenderScene::Scratch s;
-      s.x0 = -30 + 60 * U(rng);
-      s.y0 = -25 + 50 * U(rng);
-      s.x1 = s.x0 + 20 * (U(rng) - 0.5);
-      s.y1 = s.y0 + 20 * (U(rng) - 0.5);
-      s.width = 0.05 + 0.3 * U(rng);
-      scene.scratches.push_back(s);
-    }
-    // Part markings: one or two lines of text, 2 to 8 mm high (an O as large as the hole), dark
-    // ink or light etching, any orientation.
-    static const char* const kMarkings[] = {"P/N A320-5741", "LOT 0815", "SN 20461 RH", "D8-1073 O", "HOLE 05", "X-TRA 7"};
-    const int lines = 1 + static_cast<int>(2 * U(rng));
-    for (int k = 0; k < lines; ++k) {
-      const std::string text = kMarkings[static_cast<std::size_t>(6 * U(rng)) % 6];
-      add_text(scene, text, Eigen::Vector2d(-30 + 40 * U(rng), -22 + 44 * U(rng)), 2 + 6 * U(rng), 2 * 3.14159265358979 * U(rng),
-               0.15 + 0.45 * U(rng), U(rng) < 0.7 ? 40 : 220);
-    }
-    const RenderedFrame f = render_frame(scene);
-    DetectionOptions o;
-    o.camera = scene.camera;
-    o.target = scene.target;
-    if (detect_target(f.image.view(), o).ok()) ++false_ours;
-    if (baseline_contour(f.image, scene.camera.fx * 2.5 / 220.0)) ++false_cont;
-    if (baseline_blob(f.image, scene.camera.fx * 2.5 / 220.0)) ++false_base;
+  // part-marking text), looked for as a hole and then as a ring.
+  for (int kind : {1, 0}) {
+    if ((kind == 0 && !rings) || (kind == 1 && !holes)) continue;
+    const FalseDetections fd = false_detections(kind == 0, distractor_frames, baselines, rng);
+    std::printf("False detections as a %s on %d frames with distractors only (scratches, discs of the wrong size, text): ours %d",
+                kind == 0 ? "ring" : "hole", distractor_frames, fd.ours);
+    if (baselines) std::printf(", contour + fitEllipse %d, SimpleBlobDetector %d", fd.contour, fd.blob);
+    std::printf("\n");
+    char b[120];
+    std::snprintf(b, sizeof b, "%s: %d false detections on %d distractor frames (0 allowed)", kind == 0 ? "ring" : "hole", fd.ours,
+                  distractor_frames);
+    bars.add(fd.ours == 0, b);
   }
-  std::printf("False detections on %d frames with distractors only (scratches, discs of the wrong size, text): ours %d, contour + fitEllipse %d, SimpleBlobDetector %d\n",
-              distractor_frames, false_ours, false_cont, false_base);
   std::sort(times.begin(), times.end());
   if (!times.empty())
     std::printf("Time per full 2448x2050 frame (ours, one core): median %.2f ms, max %.2f ms (target <= 6 ms)\n",
                 times[times.size() / 2], times.back());
-  return 0;
+  return bars.report();
 }
