@@ -578,6 +578,62 @@ std::vector<double> outlier_statistics(const std::vector<Linearized>& lin, const
   return stat;
 }
 
+// The worst predicted 3-sigma point error of the fit on `subset` linearized in `lin` (infinity
+// when the subset does not determine the pose).
+double subset_worst_three_sigma(const std::vector<Linearized>& lin, const std::vector<std::size_t>& subset, const Transform& pose,
+                                const std::vector<Eigen::Vector3d>& points) {
+  Matrix6d info = Matrix6d::Zero();
+  for (std::size_t k : subset) {
+    if (!lin[k].valid) continue;
+    const Eigen::Matrix<double, 2, 6> wj = lin[k].whitening * lin[k].jacobian;
+    info.noalias() += wj.transpose() * wj;
+  }
+  const Eigen::LDLT<Matrix6d> ldlt(info);
+  if (ldlt.info() != Eigen::Success || !(ldlt.vectorD().minCoeff() > 1e-12 * ldlt.vectorD().maxCoeff()))
+    return std::numeric_limits<double>::infinity();
+  return worst_three_sigma(ldlt.solve(Matrix6d::Identity()), pose, points);
+}
+
+// Baarda's order: the global model test before the tests of single observations. Rejections
+// are undone when the fit on every observation is consistent with the noise model (its
+// chi-square, 2 N - 6 dof, within the 1 - false_alarm quantile) and either
+//   - every observation passes its own test at that fit's pose (the rejection was made at a
+//     pose the rejected observation no longer pulled, which a weak geometry lets drift), or
+//   - the rejected observations carry the geometry: without them the predicted worst 3-sigma
+//     is more than kCarriesGeometry times the fit with them. A good observation fails its own
+//     test by chance at the false-alarm rate (1e-3); when the others alone are a weak geometry
+//     (one image per point, poses far from the nominal ones) their fit drifts far: seen in the
+//     bench, one good image rejected and the other five solved 3.4 degrees off.
+// The global test alone lacks the power to see one moderate error among many (a centre 30 px
+// off among 24 images), and such an error does not carry the geometry, so it stays rejected.
+void keep_all_when_globally_consistent(const SolveProblem& problem, const std::vector<Prepared>& prep, const NoiseTerms& n,
+                                       const std::vector<std::size_t>& all, double false_alarm, double limit2, Transform& pose,
+                                       std::vector<std::size_t>& used, std::vector<Linearized>& lin, SolveReport& report) {
+  constexpr double kCarriesGeometry = 3.0;
+  const detail::RefineResult r = refine_subset(problem, prep, lin, all, pose, true);
+  report.stats.refine_iterations += r.iterations;
+  if (!r.usable) return;
+  std::vector<Linearized> lin_all;
+  linearize_all(problem, prep, r.base_from_workpiece, n, lin_all);
+  double chi2 = 0.0;
+  for (std::size_t k : all) {
+    if (!lin_all[k].valid) return;
+    chi2 += (lin_all[k].whitening * lin_all[k].residual).squaredNorm();
+  }
+  const double dof = 2.0 * static_cast<double>(all.size()) - 6.0;
+  if (!(dof > 0) || chi2 > chi2_quantile(dof, 1.0 - false_alarm)) return;
+  const std::vector<double> stat = outlier_statistics(lin_all, all, all.size());
+  const bool each_passes = std::all_of(all.begin(), all.end(), [&](std::size_t k) { return stat[k] <= limit2; });
+  if (!each_passes) {
+    const double with_all = subset_worst_three_sigma(lin_all, all, r.base_from_workpiece, problem.points);
+    const double without = subset_worst_three_sigma(lin, used, pose, problem.points);
+    if (!(without > kCarriesGeometry * with_all)) return;
+  }
+  pose = r.base_from_workpiece;
+  used = all;
+  lin = std::move(lin_all);
+}
+
 SolveReport fail(SolveReport report, SolveStatus status, std::string message) {
   report.status = status;
   report.message = std::move(message);
@@ -761,6 +817,9 @@ SolveReport solve_valid(const SolveProblem& problem, const SolveOptions& options
       rebuild_used();
     }
     std::sort(used.begin(), used.end());
+    if (used.size() < count) keep_all_when_globally_consistent(problem, prep, n, all, options.outlier_false_alarm,
+                                                                 threshold2 * report.residual_scale * report.residual_scale, pose, used,
+                                                                 lin, report);
     if (used.size() < 4 || distinct_points(prep, used) < 3 || 2 * used.size() < count)
       return fail(report, SolveStatus::no_consensus,
                   "no consensus: only " + std::to_string(used.size()) + " of " + std::to_string(count) +

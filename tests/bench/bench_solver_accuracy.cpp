@@ -270,10 +270,10 @@ int main(int argc, char** argv) {
     std::snprintf(what, sizeof what,
                   "6 images, poses perturbed: no wrong-branch robust solution (robust %d, paper %d of %d = %.2f %%)",
                   count_wrong(r6v), count_wrong(p6v), trials, 100.0 * count_wrong(p6v) / trials);
-    // Not yet a bar: with seed 1 the robust solve is wrong in 1 of 5000 (trial 3612: one good image
-    // rejected, the other five give a 3.4 degree solution that predicts 40 mm at 3 sigma, so its
-    // verdict is FAIL; 0 of 20000 other seeds). Issue 16 keeps "0 flips" open until it holds.
-    std::printf("  [INFO] %-14s %s\n", "6-perturbed", what);
+    // Seed 1 once had 1 of 5000 wrong here (trial 3612: one good image rejected, the other five
+    // solved 3.4 degrees off); the global model test of the outlier stage (solver.cpp,
+    // keep_all_when_globally_consistent) keeps such an image.
+    bar("6-perturbed", count_wrong(r6v) == 0, what);
     // The case must exist: with no paper flip at all, the scenario would show nothing.
     bar("6-perturbed-case", trials < 500 || count_wrong(p6v) > 0, "6 images, poses perturbed: the paper's pipeline does flip here");
   }

@@ -320,3 +320,37 @@ TEST(Solver, SurvivesHostileInput) {
   }
   EXPECT_GT(ok, 0);  // some of the perturbed problems are still solvable
 }
+
+TEST(Solver, GoodImageThatCarriesTheGeometryIsKept) {
+  // Trial 3612 of the accuracy bench's perturbed 6-image scenario (seed 1, stream 4): one good
+  // image fails its own outlier test by chance, and the other five alone solve 3.4 degrees off.
+  // The global model test keeps it: all six used, the frame within 1 degree and a few mm.
+  SimulationOptions o;
+  o.seed = (std::uint64_t{1} << 32) | (std::uint64_t{4} << 24) | 3612U;
+  o.first_image_at_nominal = false;
+  o.pose_variation_deg = 15.0;
+  const SimulatedCell cell = simulate_cell(paper_cell_geometry(), o);
+  const SolveProblem problem = solve_problem_from_session(cell.session);
+  const SolveReport r = solve_workpiece_pose(problem, {});
+  ASSERT_TRUE(r.ok()) << r.message;
+  int used = 0;
+  for (const auto& ob : r.observations) used += ob.used ? 1 : 0;
+  EXPECT_EQ(used, 6);
+  EXPECT_LT(rotation_angle_between(r.base_from_workpiece.linear(), cell.base_from_workpiece.linear()) * 180.0 / 3.14159265358979, 1.0);
+  EXPECT_LT(point_rms(r.base_from_workpiece, cell.base_from_workpiece, problem), 5.0);
+}
+
+TEST(Solver, ModerateOutlierAmongManyStaysRejected) {
+  // A centre 30 px off among 24 images passes the global chi-square test but not its own: it is
+  // still rejected (the global test alone lacks the power to see it).
+  const SimulatedCell cell = make_cell(4, 77, 0.1, 0.1, 0.02, {OutlierSpec{OutlierSpec::Kind::pixel_offset, 30.0, 5}});
+  const SolveProblem problem = solve_problem_from_session(cell.session);
+  const SolveReport r = solve_workpiece_pose(problem, {});
+  ASSERT_TRUE(r.ok()) << r.message;
+  EXPECT_FALSE(r.observations[5].used);
+  for (std::size_t k = 0; k < r.observations.size(); ++k) {
+    if (k != 5) {
+      EXPECT_TRUE(r.observations[k].used) << k;
+    }
+  }
+}
