@@ -193,7 +193,9 @@ TEST_F(ControllerStorage, FilesystemFullThenReadOnlyMidJobIsStorageFailedAndLose
   const fs::path job = store.job_directory(c->current_serial());
   ASSERT_EQ(observations_on_disk(job), 1u);
 
-  // Full: ENOSPC while the frame is written.
+  // Full: ENOSPC while the frame is written. The capture's crop and events are written off the
+  // worker; they are on disk first, so what fills the disk is the filler alone.
+  ASSERT_TRUE(c->wait_background_idle(std::chrono::seconds(30)));
   ASSERT_GT(small.fill(), 0u);
   EXPECT_EQ(run(*c, PlcCommandCode::capture, 2), ResultCode::storage_failed);
   EXPECT_EQ(c->machine_snapshot().captures().size(), 1u);
@@ -205,7 +207,9 @@ TEST_F(ControllerStorage, FilesystemFullThenReadOnlyMidJobIsStorageFailedAndLose
   ASSERT_EQ(run(*c, PlcCommandCode::capture, 2), ResultCode::ok);
   EXPECT_EQ(observations_on_disk(job), 2u);
 
-  // Read-only (EROFS even for root).
+  // Read-only (EROFS even for root). A remount to read-only is refused (EBUSY) while a file is
+  // open for writing, so the background writers finish first.
+  ASSERT_TRUE(c->wait_background_idle(std::chrono::seconds(30)));
   ASSERT_TRUE(small.set_read_only(true));
   EXPECT_EQ(run(*c, PlcCommandCode::capture, 3), ResultCode::storage_failed);
   EXPECT_EQ(run(*c, PlcCommandCode::new_job, 0, 10), ResultCode::storage_failed);
