@@ -549,16 +549,21 @@ Vector6d kuka_sigma(const Transform& t, const Matrix6d& cov) {
 //   not used k:  r^T (I + A N^-1 A^T)^-1 r   (predictive: the fit excludes k)
 // Both equal the statistic of k against the fit without k (exact for linear least squares).
 // An observation the others cannot check (I - H nearly singular) gets 0: it cannot be judged.
+// Information matrix of the pose from the whitened Jacobians of `subset` (invalid ones skipped).
+Matrix6d information_of(const std::vector<Linearized>& lin, const std::vector<std::size_t>& subset) {
+  Matrix6d info = Matrix6d::Zero();
+  for (std::size_t k : subset) {
+    if (!lin[k].valid) continue;
+    const Eigen::Matrix<double, 2, 6> wj = lin[k].whitening * lin[k].jacobian;
+    info.noalias() += wj.transpose() * wj;
+  }
+  return info;
+}
+
 std::vector<double> outlier_statistics(const std::vector<Linearized>& lin, const std::vector<std::size_t>& used,
                                        std::size_t count) {
   std::vector<double> stat(count, std::numeric_limits<double>::infinity());
-  Matrix6d info = Matrix6d::Zero();
-  for (std::size_t k : used) {
-    if (!lin[k].valid) continue;
-    const Eigen::Matrix<double, 2, 6> a = lin[k].whitening * lin[k].jacobian;
-    info.noalias() += a.transpose() * a;
-  }
-  const Eigen::LDLT<Matrix6d> ldlt(info);
+  const Eigen::LDLT<Matrix6d> ldlt(information_of(lin, used));
   if (ldlt.info() != Eigen::Success) return stat;
   std::vector<char> is_used(count, 0);
   for (std::size_t k : used) is_used[k] = 1;
@@ -582,13 +587,7 @@ std::vector<double> outlier_statistics(const std::vector<Linearized>& lin, const
 // when the subset does not determine the pose).
 double subset_worst_three_sigma(const std::vector<Linearized>& lin, const std::vector<std::size_t>& subset, const Transform& pose,
                                 const std::vector<Eigen::Vector3d>& points) {
-  Matrix6d info = Matrix6d::Zero();
-  for (std::size_t k : subset) {
-    if (!lin[k].valid) continue;
-    const Eigen::Matrix<double, 2, 6> wj = lin[k].whitening * lin[k].jacobian;
-    info.noalias() += wj.transpose() * wj;
-  }
-  const Eigen::LDLT<Matrix6d> ldlt(info);
+  const Eigen::LDLT<Matrix6d> ldlt(information_of(lin, subset));
   if (ldlt.info() != Eigen::Success || !(ldlt.vectorD().minCoeff() > 1e-12 * ldlt.vectorD().maxCoeff()))
     return std::numeric_limits<double>::infinity();
   return worst_three_sigma(ldlt.solve(Matrix6d::Identity()), pose, points);
@@ -860,12 +859,10 @@ SolveReport solve_valid(const SolveProblem& problem, const SolveOptions& options
     }
 
   // Information matrix and covariance at the final pose.
-  Matrix6d info = Matrix6d::Zero();
+  const Matrix6d info = information_of(lin, used);
   double chi2 = 0.0, sq_px = 0.0;
   for (std::size_t k : used) {
     if (!lin[k].valid) continue;
-    const Eigen::Matrix<double, 2, 6> wj = lin[k].whitening * lin[k].jacobian;
-    info.noalias() += wj.transpose() * wj;
     chi2 += (lin[k].whitening * lin[k].residual).squaredNorm();
     sq_px += lin[k].residual.squaredNorm();
   }
