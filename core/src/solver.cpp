@@ -609,6 +609,10 @@ void keep_all_when_globally_consistent(const SolveProblem& problem, const std::v
                                        const std::vector<std::size_t>& all, double false_alarm, double limit2, Transform& pose,
                                        std::vector<std::size_t>& used, std::vector<Linearized>& lin, SolveReport& report) {
   constexpr double kCarriesGeometry = 3.0;
+  // An observation that cannot be linearized at this pose (behind the camera) would enter the
+  // refinement unwhitened: no second look then.
+  for (std::size_t k : all)
+    if (!lin[k].valid) return;
   const detail::RefineResult r = refine_subset(problem, prep, lin, all, pose, true);
   report.stats.refine_iterations += r.iterations;
   if (!r.usable) return;

@@ -494,9 +494,9 @@ int main(int argc, char** argv) {
     if (baselines) std::printf(", contour + fitEllipse %d, SimpleBlobDetector %d", fd.contour, fd.blob);
     std::printf("\n");
     char b[120];
-    std::snprintf(b, sizeof b, "%s: %d false detections on %d distractor frames (0 allowed)", kind == 0 ? "ring" : "hole", fd.ours,
-                  distractor_frames);
-    bars.add(fd.ours == 0, b);
+    std::snprintf(b, sizeof b, "%s: %d false detections on %d distractor frames (0 allowed; none drawn is not a pass)",
+                  kind == 0 ? "ring" : "hole", fd.ours, distractor_frames);
+    bars.add(distractor_frames > 0 && fd.ours == 0, b);
   }
   std::sort(times.begin(), times.end());
   if (!times.empty())

@@ -9,10 +9,10 @@
 //   - one more client is the PLC: a job loop (NEW_JOB, a CAPTURE of every observation of the
 //     simulated cell with the robot driven there first, SOLVE) repeating until the time is up;
 //   - the fake GigE camera serves the frame of each pose on request;
-//   - a probe thread at SCHED_FIFO 95 (MachineProbe) records every moment the machine itself
-//     held a core for more than 2 ms; each controller timeout is listed with whether it fell in
-//     such a stall, and the simulator's own late wake-ups are counted (the bound counts every
-//     timeout, whoever caused it: the attribution only says where to look).
+//   - one probe thread per core at SCHED_FIFO 95 (MachineProbe) records every moment the
+//     machine itself held a core for more than 2 ms; each controller timeout is set beside those
+//     stalls (the first 20 listed, with the stall's length) and the simulator's own late
+//     wake-ups are counted. The RSI bound leaves out the timeouts in such stalls (below).
 // cellalignd's resident memory and open file descriptors are read from /proc at start, after
 // the first job (warm-up: buffers and caches reach their working size) and at the end, each
 // time between jobs (idle). Printed as a table; the exit status says whether every bound held.
@@ -23,9 +23,9 @@
 //   (default 200: the contract's);
 //   RSI cycles the controller saw unanswered in time while the machine ran (no stall of the
 //   probes in the cycle): at most --max-rsi-unanswered-pct (0.1) % of those sent (the simulator
-//   runs SCHED_FIFO, as a controller is hard real-time; the daemon's RSI thread too); every
-//   timeout, the ones in machine stalls among them, is printed; ctest uses these bounds, run
-//   alone (label soak);
+//   runs SCHED_FIFO, as a controller is hard real-time; the daemon's RSI thread too); the
+//   number of all timeouts and of those in machine stalls is printed, the first 20 listed;
+//   ctest uses these bounds, run alone (label soak);
 //   no hidden retry of the camera link (re-trigger, stream rebuild) in any capture;
 //   resident memory at the end at most --max-rss-growth-mib (default 16) above the warm-up value;
 //   open descriptors and threads at the end equal to their warm-up counts.
@@ -237,25 +237,29 @@ class MachineProbe {
   std::thread thread_;
 };
 
-// Each controller timeout (the end of its cycle, ms, CLOCK_MONOTONIC) set beside the machine's
-// stalls: a timeout whose cycle [end - 4 ms, end] overlaps a stall (widened by 1 ms) is one the
-// machine explains.
+// Each controller timeout of the soak (the end of its cycle, ms, CLOCK_MONOTONIC; those the
+// simulator recorded after the `robot_before` statistics) set beside the machine's stalls: a
+// timeout whose cycle [end - 4 ms, end] overlaps a stall of any core (widened by 1 ms) is one the
+// machine explains. Any core, not all: a thread on a virtual core the hypervisor holds is stuck
+// there (the guest's scheduler does not know the core is stopped), and which core the daemon's
+// RSI thread or the simulator ran on in that cycle is not known.
 struct TimeoutAttribution {
   std::size_t timeouts = 0;
   std::size_t during_machine_stall = 0;
   std::size_t controller_overruns = 0;  // the simulator itself woke whole cycles late
-  std::string listing;                  // the first 20: seconds since the start, the stall
+  std::string listing;                  // the first 20: seconds since `from_ns`, the stall
 };
 
-TimeoutAttribution attribute_timeouts(const nlohmann::json& robot_after, std::int64_t from_ns,
+TimeoutAttribution attribute_timeouts(const nlohmann::json& robot_before, const nlohmann::json& robot_after, std::int64_t from_ns,
                                       const std::vector<MachineProbe::Stall>& stalls, double cycle_ms) {
   TimeoutAttribution a;
-  const auto in_window = [&](double t_ms) { return t_ms * 1e6 >= static_cast<double>(from_ns); };
-  for (const auto& t : robot_after.value("overrun_at_ms", nlohmann::json::array()))
-    if (in_window(t.get<double>())) ++a.controller_overruns;
-  for (const auto& t : robot_after.value("timeout_at_ms", nlohmann::json::array())) {
-    const double end_ms = t.get<double>();
-    if (!in_window(end_ms)) continue;
+  const nlohmann::json none = nlohmann::json::array();
+  const auto recorded_before = [&](const char* key) { return robot_before.value(key, none).size(); };
+  const nlohmann::json overruns = robot_after.value("overrun_at_ms", none);
+  if (overruns.size() > recorded_before("overrun_at_ms")) a.controller_overruns = overruns.size() - recorded_before("overrun_at_ms");
+  const nlohmann::json timeouts = robot_after.value("timeout_at_ms", none);
+  for (std::size_t i = recorded_before("timeout_at_ms"); i < timeouts.size(); ++i) {
+    const double end_ms = timeouts[i].get<double>();
     ++a.timeouts;
     double held_ms = 0;
     for (const MachineProbe::Stall& s : stalls) {
@@ -410,7 +414,7 @@ int main(int argc, char** argv) {
       stall_count += p->stall_count();
       probes_realtime = probes_realtime && p->realtime();
     }
-    const TimeoutAttribution who = attribute_timeouts(robot_after, window_from_ns, stalls, robot_after.value("cycle_ms", 4.0));
+    const TimeoutAttribution who = attribute_timeouts(robot_before, robot_after, window_from_ns, stalls, robot_after.value("cycle_ms", 4.0));
     double longest_stall_ms = 0;
     for (const auto& st : stalls) longest_stall_ms = std::max(longest_stall_ms, static_cast<double>(st.late_ns) * 1e-6);
     const double rss_growth_mib = static_cast<double>(at_end.rss_kib - after_warmup.rss_kib) / 1024.0;
@@ -475,7 +479,7 @@ int main(int argc, char** argv) {
     // (above every thread of ours) were held too is not a measurement of the daemon. Without
     // real-time probes nothing is excused.
     const std::int64_t excused = probes_realtime ? static_cast<std::int64_t>(who.during_machine_stall) : 0;
-    const std::int64_t unexcused = rsi_timeouts - excused;
+    const std::int64_t unexcused = std::max<std::int64_t>(0, rsi_timeouts - excused);
     if (static_cast<double>(unexcused) > args.max_rsi_unanswered_pct * 0.01 * static_cast<double>(rsi_sent))
       broken.push_back("RSI: " + std::to_string(unexcused) + " of " + std::to_string(rsi_sent) +
                        " cycles unanswered in time while the machine ran (" + std::to_string(rsi_timeouts) + " in all)");

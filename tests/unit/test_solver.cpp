@@ -336,6 +336,7 @@ TEST(Solver, GoodImageThatCarriesTheGeometryIsKept) {
   int used = 0;
   for (const auto& ob : r.observations) used += ob.used ? 1 : 0;
   EXPECT_EQ(used, 6);
+  EXPECT_GT(r.stats.outlier_rounds, 0);  // the loop did reject it (this is still that trial)
   EXPECT_LT(rotation_angle_between(r.base_from_workpiece.linear(), cell.base_from_workpiece.linear()) * 180.0 / 3.14159265358979, 1.0);
   EXPECT_LT(point_rms(r.base_from_workpiece, cell.base_from_workpiece, problem), 5.0);
 }
@@ -350,6 +351,26 @@ TEST(Solver, ModerateOutlierAmongManyStaysRejected) {
   EXPECT_FALSE(r.observations[5].used);
   for (std::size_t k = 0; k < r.observations.size(); ++k) {
     if (k != 5) {
+      EXPECT_TRUE(r.observations[k].used) << k;
+    }
+  }
+}
+
+TEST(Solver, GrossOutlierAmongSixImagesStaysRejected) {
+  // One image per point, perturbed poses (where every image carries the geometry): a centre 30 px
+  // off fails the global chi-square test, so its rejection stands.
+  SimulationOptions o;
+  o.seed = 4242;
+  o.first_image_at_nominal = false;
+  o.pose_variation_deg = 15.0;
+  o.outliers = {OutlierSpec{OutlierSpec::Kind::pixel_offset, 30.0, 2}};
+  const SimulatedCell cell = simulate_cell(paper_cell_geometry(), o);
+  const SolveProblem problem = solve_problem_from_session(cell.session);
+  const SolveReport r = solve_workpiece_pose(problem, {});
+  ASSERT_TRUE(r.ok()) << r.message;
+  EXPECT_FALSE(r.observations[2].used);
+  for (std::size_t k = 0; k < r.observations.size(); ++k) {
+    if (k != 2) {
       EXPECT_TRUE(r.observations[k].used) << k;
     }
   }

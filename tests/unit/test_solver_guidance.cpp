@@ -1,6 +1,8 @@
 // Next-capture guidance against brute force: for every locating point, the true improvement of
-// one more image of it, measured by Monte Carlo over whole data sets against the ground truth,
-// not by the covariance formula the guidance itself uses.
+// one more image of it. The truth is the solve of noise-free data at the true poses (the
+// covariance formula the guidance uses too, but at the truth instead of the noisy estimate, and
+// with the image really added and solved); a second test checks that first-order truth against
+// Monte Carlo over whole noisy data sets.
 #include "cellalign/simulation.hpp"
 #include "cellalign/solver.hpp"
 

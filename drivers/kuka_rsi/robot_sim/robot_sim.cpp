@@ -25,6 +25,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <deque>
 #include <fstream>
@@ -63,8 +64,12 @@ class PiMutex {
   PiMutex() {
     pthread_mutexattr_t attr;
     pthread_mutexattr_init(&attr);
-    pthread_mutexattr_setprotocol(&attr, PTHREAD_PRIO_INHERIT);
-    pthread_mutex_init(&m_, &attr);
+    const int rc = pthread_mutexattr_setprotocol(&attr, PTHREAD_PRIO_INHERIT);
+    if (rc != 0) std::fprintf(stderr, "cellalign-robot-sim: no priority inheritance for the cycle mutex (%s)\n", std::strerror(rc));
+    if (const int e = pthread_mutex_init(&m_, &attr); e != 0) {
+      std::fprintf(stderr, "cellalign-robot-sim: cannot create the cycle mutex (%s)\n", std::strerror(e));
+      std::abort();
+    }
     pthread_mutexattr_destroy(&attr);
   }
   ~PiMutex() { pthread_mutex_destroy(&m_); }
@@ -389,29 +394,48 @@ class Robot {
     }
   }
 
+  // The cycle thread takes the same mutex every cycle: under it only plain copies and the
+  // histogram's quantiles; the JSON is built after it is released.
   std::string statistics_json() {
-    std::lock_guard lock(mutex_);
+    std::uint64_t on_time = 0, late = 0, timeouts = 0, mismatches = 0, malformed = 0, max_consecutive = 0, moves = 0;
+    std::int64_t p50 = 0, p99 = 0, p999 = 0, max_us = 0;
+    EventTimes timeout_at, overrun_at;
+    {
+      std::lock_guard lock(mutex_);
+      on_time = on_time_;
+      late = late_;
+      timeouts = timeouts_;
+      mismatches = mismatches_;
+      malformed = malformed_;
+      max_consecutive = max_consecutive_;
+      moves = segments_;
+      timeout_at = timeout_at_;
+      overrun_at = overrun_at_;
+      p50 = rtt_.quantile(0.5);
+      p99 = rtt_.quantile(0.99);
+      p999 = rtt_.quantile(0.999);
+      max_us = rtt_.max_us;
+    }
     nlohmann::json j;
     j["sent"] = sent_.load();
     j["send_errors"] = send_errors_.load();
     j["cycle_ms"] = options_.cycle_ms;
     j["expect_answers"] = options_.expect_answers;
-    j["answers_on_time"] = on_time_;
-    j["late_answers"] = late_;
-    j["timeouts"] = timeouts_;
-    j["ipoc_mismatches"] = mismatches_;
-    j["malformed_answers"] = malformed_;
-    j["max_consecutive_timeouts"] = max_consecutive_;
+    j["answers_on_time"] = on_time;
+    j["late_answers"] = late;
+    j["timeouts"] = timeouts;
+    j["ipoc_mismatches"] = mismatches;
+    j["malformed_answers"] = malformed;
+    j["max_consecutive_timeouts"] = max_consecutive;
     j["stopped_by_timeout"] = stopped_by_timeout_.load();
     j["overruns"] = overruns_.load();
     // When each timeout's cycle ended and when the controller itself woke whole cycles late
     // (CLOCK_MONOTONIC, ms; the first EventTimes::kCapacity of each).
-    j["timeout_at_ms"] = timeout_at_.to_json_ms();
-    j["overrun_at_ms"] = overrun_at_.to_json_ms();
-    j["moves"] = segments_;
+    j["timeout_at_ms"] = timeout_at.to_json_ms();
+    j["overrun_at_ms"] = overrun_at.to_json_ms();
+    j["moves"] = moves;
     j["arrived"] = arrived_.load();
-    j["rtt_us"] = {{"p50", rtt_.quantile(0.5)}, {"p99", rtt_.quantile(0.99)}, {"p999", rtt_.quantile(0.999)},
-                   {"max", rtt_.max_us}};
+    j["rtt_us"] = {{"p50", p50}, {"p99", p99}, {"p999", p999}, {"max", max_us}};
     return j.dump();
   }
 
