@@ -84,8 +84,12 @@ class Service {
     spdlog::info("{}", controller_->restore());
     if (!links_.host_check.empty()) spdlog::info("{}", links_.host_check);
     for (const std::string& w : links_.warnings) spdlog::warn("{}", w);
+    // The link's description says how it was set up (receiver, and any stream rebuilt at
+    // connect for stray packets): a capture's hidden retry is then read against it.
     if (!links_.camera->open())
       spdlog::warn("camera not reachable yet ({}); retrying in the background", links_.camera->status().last_error);
+    else
+      spdlog::info("camera link: {}", links_.camera->status().description);
     if (!links_.pose_source->open()) {
       spdlog::error("robot pose link cannot open: {}", links_.pose_source->status().last_error);
       return false;
