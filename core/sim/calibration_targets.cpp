@@ -1,9 +1,12 @@
 // Renderers of calibration boards and hole plates (see calibration_targets.hpp).
 #include "cellalign/calibration_targets.hpp"
+#include "cellalign/render.hpp"
 #include "cellalign/render_scenes.hpp"
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgproc.hpp>
+
+#include <Eigen/SVD>
 
 #include <algorithm>
 #include <cmath>
@@ -263,6 +266,57 @@ RenderedPlate render_plate(const PlateRenderScene& s) {
   }
   add_noise_and_blur(img, s.blur_sigma_px, s.noise_grey, s.seed);
   out.image = to_grey(img);
+  return out;
+}
+
+RenderedDrilledPlate render_drilled_plate(const DrilledPlateScene& s) {
+  check_camera(s.camera);
+  if (s.holes_flange.size() < 3) throw std::invalid_argument("a drilled plate needs at least 3 holes");
+  Eigen::Vector3d centroid = Eigen::Vector3d::Zero();
+  for (const Eigen::Vector3d& p : s.holes_flange) centroid += p;
+  centroid /= static_cast<double>(s.holes_flange.size());
+  Eigen::MatrixXd centred(3, static_cast<Eigen::Index>(s.holes_flange.size()));
+  for (std::size_t k = 0; k < s.holes_flange.size(); ++k) centred.col(static_cast<Eigen::Index>(k)) = s.holes_flange[k] - centroid;
+  const Eigen::JacobiSVD<Eigen::MatrixXd> svd(centred, Eigen::ComputeFullU);
+  if (!(svd.singularValues()(1) > 1e-6 * std::max(1.0, svd.singularValues()(0)))) {
+    throw std::invalid_argument("the plate's holes lie on a line: no plane");
+  }
+  // Plate frame: origin at the centroid, z the best-fit normal towards the camera.
+  Eigen::Vector3d normal = svd.matrixU().col(2);
+  const Eigen::Vector3d camera_in_flange = s.camera_from_flange.inverse().translation();
+  if (normal.dot(camera_in_flange - centroid) < 0.0) normal = -normal;
+  const Eigen::Vector3d e1 = svd.matrixU().col(0);
+  const Eigen::Vector3d e2 = normal.cross(e1);
+  Eigen::Matrix3d flange_rot_plate;
+  flange_rot_plate << e1, e2, normal;
+  const Transform flange_from_plate = make_transform(flange_rot_plate, centroid);
+
+  RenderScene scene;
+  scene.camera = s.camera;
+  scene.camera_from_target = s.camera_from_flange * flange_from_plate;
+  scene.target.kind = TargetModel::Kind::hole;
+  scene.target.edge_radii_mm = {s.hole_radius_mm};
+  scene.target.polarity = TargetModel::Polarity::dark_on_light;
+  scene.target.plate_thickness_mm = s.plate_thickness_mm;
+  scene.draw_target = false;  // every hole is a bore; the target frame is only the plate's
+  scene.blur_sigma_px = s.blur_sigma_px;
+  scene.noise_grey = s.noise_grey;
+  scene.texture = s.texture;
+  scene.seed = s.seed;
+
+  RenderedDrilledPlate out;
+  out.normal_flange = normal;
+  for (const Eigen::Vector3d& p : s.holes_flange) {
+    const Eigen::Vector3d in_plate = flange_from_plate.inverse() * p;
+    out.max_off_plane_mm = std::max(out.max_off_plane_mm, std::abs(in_plate.z()));
+    scene.bores.push_back({in_plate.x(), in_plate.y(), s.hole_radius_mm});
+    const Eigen::Vector3d on_plane = flange_from_plate * Eigen::Vector3d(in_plate.x(), in_plate.y(), 0.0);
+    out.holes_flange.push_back(on_plane);
+    const auto px = project(s.camera, s.camera_from_flange * on_plane);
+    out.true_centres_px.push_back(px ? *px : Eigen::Vector2d::Constant(kNaN));
+  }
+  RenderedFrame frame = render_frame(scene);  // validates the rest (plate in front, seen from its face)
+  out.image = std::move(frame.image);
   return out;
 }
 

@@ -247,6 +247,7 @@ class Surface {
     bottom_ratio_ = 1.0 + target.plate_thickness_mm / camera_centre_target.z();
     camera_xy_ = camera_centre_target.head<2>();
     circles_ = scene.distractor_circles;
+    bores_ = scene.bores;
     for (const RenderScene::Scratch& s : scene.scratches) {
       SegmentScratch seg;
       seg.a = Eigen::Vector2d(s.x0, s.y0);
@@ -266,6 +267,11 @@ class Surface {
       // Through the opening: the ray meets the bore wall unless it is still inside the circle
       // when it reaches the bottom plane (the bore is convex, so it leaves it at most once).
       return bottom_point(p).squaredNorm() < radii2_[0] ? void_grey_ : wall_grey_;
+    }
+    for (const RenderScene::Bore& b : bores_) {
+      const Eigen::Vector2d c(b.x, b.y);
+      const double r2 = b.radius * b.radius;
+      if ((p - c).squaredNorm() < r2) return (bottom_point(p) - c).squaredNorm() < r2 ? void_grey_ : wall_grey_;
     }
     if (draw_ring_ && rho2 < radii2_[0]) {
       std::size_t level = 1;
@@ -295,6 +301,12 @@ class Surface {
         best = std::min(best, std::abs(bottom_point(p).norm() - radii_[0]) / bottom_ratio_);
       }
     }
+    for (const RenderScene::Bore& b : bores_) {
+      const Eigen::Vector2d c(b.x, b.y);
+      const double rho = (p - c).norm();
+      best = std::min(best, std::abs(rho - b.radius));
+      if (rho < b.radius) best = std::min(best, std::abs((bottom_point(p) - c).norm() - b.radius) / bottom_ratio_);
+    }
     for (const RenderScene::Circle& c : circles_) {
       const double dx = p.x() - c.x;
       const double dy = p.y() - c.y;
@@ -317,6 +329,7 @@ class Surface {
   double bottom_ratio_ = 1;
   Eigen::Vector2d camera_xy_ = Eigen::Vector2d::Zero();
   std::vector<RenderScene::Circle> circles_;
+  std::vector<RenderScene::Bore> bores_;
   std::vector<SegmentScratch> scratches_;
 };
 
@@ -389,6 +402,15 @@ void validate(const RenderScene& scene) {
     check_finite(c.y, "distractor_circles.y");
     check_finite(c.grey, "distractor_circles.grey");
     if (!std::isfinite(c.radius) || !(c.radius > 0.0)) fail("distractor_circles.radius: expected a positive radius, got " + std::to_string(c.radius));
+  }
+  for (const RenderScene::Bore& b : scene.bores) {
+    check_finite(b.x, "bores.x");
+    check_finite(b.y, "bores.y");
+    if (!std::isfinite(b.radius) || !(b.radius > 0.0)) fail("bores.radius: expected a positive radius, got " + std::to_string(b.radius));
+  }
+  if (!scene.bores.empty() && (!std::isfinite(scene.target.plate_thickness_mm) || scene.target.plate_thickness_mm < 0.0)) {
+    fail("target.plate_thickness_mm (the bores' depth): expected a non-negative thickness, got " +
+         std::to_string(scene.target.plate_thickness_mm));
   }
   for (const RenderScene::Scratch& s : scene.scratches) {
     check_finite(s.x0, "scratches.x0");

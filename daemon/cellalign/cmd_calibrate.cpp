@@ -6,7 +6,7 @@
 #include "files.hpp"
 
 #include "cellalign/calibration.hpp"
-#include "cellalign/detection.hpp"
+#include "cellalign/calibration_plate.hpp"
 #include "cellalign/provenance.hpp"
 #include "cellalign/session.hpp"
 
@@ -190,6 +190,23 @@ nlohmann::json hand_eye_report_json(const HandEyeReport& r) {
   return j;
 }
 
+// The plate hand-eye's perspective correction: counts, the largest shift, and per image which
+// holes were corrected and any note. Throws std::bad_alloc only.
+nlohmann::json plate_correction_json(const HandEyePlateImagesReport& r, const std::vector<std::string>& files) {
+  nlohmann::json j;
+  j["holes_seen"] = r.holes_seen;
+  j["holes_corrected"] = r.holes_corrected;
+  j["max_shift_px"] = r.max_shift_px;
+  j["plate_normal_flange"] = {r.normal_flange.x(), r.normal_flange.y(), r.normal_flange.z()};
+  j["images"] = nlohmann::json::array();
+  for (std::size_t i = 0; i < r.images.size() && i < files.size(); ++i) {
+    nlohmann::json img{{"image", files[i]}, {"corrected", r.images[i].corrected}};
+    if (!r.images[i].note.empty()) img["note"] = r.images[i].note;
+    j["images"].push_back(img);
+  }
+  return j;
+}
+
 void print_hand_eye(const HandEyeReport& r) {
   const Eigen::Matrix4d m = r.camera_from_flange.matrix();
   std::cout << "camera_from_flange:\n";
@@ -299,6 +316,7 @@ int run_intrinsics(const IntrinsicsArgs& a) {
   nlohmann::json block = camera_block(r.camera);
   try {
     std::vector<std::string> used;
+    used.reserve(views.size());
     for (const IntrinsicsView& v : views) used.push_back(v.name);
     block["provenance"] = provenance_of(a.skew ? "zhang+ceres_skew" : "zhang", r.rms_px, used);
     if (!a.out.empty()) write_block(a.out, "camera", block);
@@ -371,37 +389,24 @@ int run_plate(const PlateArgs& a) {
     return kExitBadInput;
   }
   o.pixel_sigma_px = a.sigma;
-  DetectionOptions d;
-  d.camera = o.camera;
-  d.target = o.plate.target;
-  d.working_distance_mm = o.plate.working_distance_mm;
-  d.all_targets = true;
-  std::vector<std::vector<Eigen::Vector2d>> detections;
-  for (std::size_t i = 0; i < a.images.size(); ++i) {
-    progress.step("detecting holes in " + a.images[i]);
-    GreyImage img;
+  std::vector<GreyImage> images;
+  for (const std::string& file : a.images) {
+    progress.step("reading " + file);
     try {
-      img = read_grey_image(a.images[i]);
+      images.push_back(read_grey_image(file));
     } catch (const std::exception& e) {
       std::cerr << who << ": " << e.what() << "\n";
       return kExitBadInput;
     }
-    if (img.width != o.camera.width || img.height != o.camera.height) {
-      std::cerr << who << ": " << a.images[i] << ": " << img.width << "x" << img.height << " px, the camera of " << a.camera << " is "
-                << o.camera.width << "x" << o.camera.height << "\n";
-      return kExitBadInput;
-    }
-    const DetectionReport r = detect_target(img.view(), d);
-    if (!r.ok()) {
-      std::cerr << who << ": " << a.images[i] << ": no plate holes found: " << to_string(r.status) << ": " << r.reason << "\n";
-      return kExitBadInput;
-    }
-    std::vector<Eigen::Vector2d> c;
-    for (const Detection& t : r.targets) c.push_back(t.centre_px);
-    detections.push_back(std::move(c));
   }
-  progress.step("matching and solving");
-  HandEyeReport r = calibrate_hand_eye_from_plate(detections, o);
+  std::vector<ImageView> views;
+  views.reserve(images.size());
+  for (const GreyImage& img : images) views.push_back(img.view());
+  progress.step("detecting, matching and solving (then again with each hole corrected for perspective)");
+  HandEyePlateImagesOptions po;
+  po.hand_eye = o;
+  const HandEyePlateImagesReport pr = calibrate_hand_eye_from_plate_images(views, po);
+  const HandEyeReport& r = pr.hand_eye;
   if (!r.ok()) {
     // The core names images by index; say which file.
     std::string reason = r.reason;
@@ -430,10 +435,15 @@ int run_plate(const PlateArgs& a) {
     j["leave_one_out"] = nlohmann::json::array();
     for (const LeaveOneOutRow& row : r.leave_one_out)
       j["leave_one_out"].push_back({{"id", row.id}, {"error_px", row.error_px}, {"error_mm", row.error_mm}});
+    j["perspective_correction"] = plate_correction_json(pr, a.images);
     std::cout << j.dump(2) << "\n";
   } else {
     std::cout << "hand-eye from " << a.images.size() << " plate image(s), " << o.plate.holes.size() << " holes (" << a.plate << ")\n";
     print_hand_eye(r);
+    std::cout << "perspective correction: " << pr.holes_corrected << " of " << pr.holes_seen
+              << " hole centres corrected from the first solve's plate normal, largest shift " << num(pr.max_shift_px, 4) << " px\n";
+    for (std::size_t i = 0; i < pr.images.size(); ++i)
+      if (!pr.images[i].note.empty()) std::cout << "  " << a.images[i] << ": " << pr.images[i].note << "\n";
     std::cout << "per hole: residual px\n";
     for (const HoleResidual& h : r.residuals)
       std::cout << "  " << a.images[h.image] << " hole " << h.id << ": " << num(h.residual_px, 4) << "\n";

@@ -207,6 +207,8 @@ TEST(CliCalibrate, HandEyeFromRenderedPlateWithTheShippedTable2File) {
   EXPECT_LT((got.translation() - truth.translation()).norm(), 0.5);
   EXPECT_EQ(j["leave_one_out"].size(), 9u);
   for (const auto& row : j["leave_one_out"]) EXPECT_LT(row["error_px"].get<double>(), 0.2);
+  // Flat discs (a one-edge ring) are corrected too, by the pole of the plate's vanishing line.
+  EXPECT_EQ(j["perspective_correction"]["holes_corrected"], 9);
   const nlohmann::json written = parse_json_text(files::read_file_bounded(dir / "he.json"));
   EXPECT_EQ(written["hand_eye"], j["hand_eye"]);
   // Provenance: the image, the plate file and the camera file, each with its digest.
@@ -226,6 +228,37 @@ TEST(CliCalibrate, HandEyeFromRenderedPlateWithTheShippedTable2File) {
   write_text(dir / "other.csv", "1,0,0,202\n2,6,0,202\n3,12,0,202\n4,0,6,202\n5,6,6,202\n6,12,6,202\n7,0,12,202\n8,6,12,202\n9,14,14,202\n");
   EXPECT_EQ(run_cli(base + "--plate " + (dir / "other.csv").string() + " " + (dir / "plate.png").string()).exit_code, 1);
   EXPECT_EQ(run_cli(base + "--plate " + plate_file + " " + (dir / "nothing.png").string()).exit_code, 2);
+  remove_dir(dir);
+}
+
+// A plate of drilled holes, as a real plate is: the command corrects every hole for perspective
+// from its first solve and says so; the hand-eye is within the plate test's bars of the truth.
+TEST(CliCalibrate, HandEyeFromRenderedDrilledPlateCorrectsEachHole) {
+  const fs::path dir = temp_dir("drilled");
+  const CameraModel cam = paper_scene_camera();
+  write_text(dir / "camera.json", nlohmann::json{{"camera", camera_block(cam)}}.dump());
+  PlateModel plate = parse_plate_text(files::read_file_bounded(std::string(CELLALIGN_TEST_DATA) + "/calibration/paper_table2_plate.json"));
+  DrilledPlateScene s;
+  s.camera = cam;
+  s.camera_from_flange = plate_camera_from_flange(plate);
+  for (const auto& h : plate.holes) s.holes_flange.push_back(h.flange_mm);
+  const RenderedDrilledPlate img = render_drilled_plate(s);
+  files::write_grey_png(dir / "plate.png", img.image);
+  // The plate file of what was drilled: the centres on their plane, holes 1 mm in radius, 1.5 mm deep.
+  for (std::size_t k = 0; k < plate.holes.size(); ++k) plate.holes[k].flange_mm = img.holes_flange[k];
+  plate.target.kind = TargetModel::Kind::hole;
+  plate.target.edge_radii_mm = {s.hole_radius_mm};
+  plate.target.plate_thickness_mm = s.plate_thickness_mm;
+  write_text(dir / "drilled.json", plate_to_json(plate).dump());
+  const testing::CliRun r = run_cli("calibrate hand-eye-plate --camera " + (dir / "camera.json").string() + " --plate " +
+                                    (dir / "drilled.json").string() + " " + (dir / "plate.png").string() + " --json");
+  ASSERT_EQ(r.exit_code, 0) << r.out;
+  const nlohmann::json j = nlohmann::json::parse(r.out);
+  EXPECT_EQ(j["perspective_correction"]["holes_seen"], 9);
+  EXPECT_EQ(j["perspective_correction"]["holes_corrected"], 9);
+  const Transform got(matrix_from_json(j["hand_eye"]["camera_from_flange"], "hand_eye.camera_from_flange"));
+  EXPECT_LT(rad_to_deg(rotation_angle_between(got.linear(), s.camera_from_flange.linear())), 0.1);
+  EXPECT_LT((got.translation() - s.camera_from_flange.translation()).norm(), 0.5);
   remove_dir(dir);
 }
 

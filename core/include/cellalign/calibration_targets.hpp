@@ -65,4 +65,32 @@ struct RenderedPlate {
 // are not exactly coplanar (Table 2) stay exact. Throws std::invalid_argument for an unusable scene.
 RenderedPlate render_plate(const PlateRenderScene& scene);
 
+// A plate of drilled through-holes on the flange, rendered by the hole renderer (render.hpp:
+// textured metal, bore walls, uneven light), as the plate hand-eye sees it in a real cell.
+struct DrilledPlateScene {
+  CameraModel camera;
+  Transform camera_from_flange = Transform::Identity();
+  std::vector<Eigen::Vector3d> holes_flange;  // centres on the plate surface, flange frame, mm
+  double hole_radius_mm = 1.0;
+  double plate_thickness_mm = 1.5;
+  double blur_sigma_px = 1.0;
+  double noise_grey = 2.0;
+  bool texture = true;
+  std::uint64_t seed = 1;
+};
+
+struct RenderedDrilledPlate {
+  GreyImage image;
+  // The plate is flat: the given centres moved onto their best-fit plane, which is what was
+  // drawn and is the ground truth (the plate model for a test), in the given order.
+  std::vector<Eigen::Vector3d> holes_flange;
+  Eigen::Vector3d normal_flange = Eigen::Vector3d::UnitZ();  // the plate's normal, towards the camera
+  double max_off_plane_mm = 0.0;                             // how far a given centre lay off it
+  std::vector<Eigen::Vector2d> true_centres_px;              // projections of holes_flange
+};
+
+// Throws std::invalid_argument for an unusable scene (fewer than 3 holes, holes on a line, the
+// plate behind the camera or seen edge-on, a bad camera).
+RenderedDrilledPlate render_drilled_plate(const DrilledPlateScene& scene);
+
 }  // namespace cellalign

@@ -35,6 +35,11 @@ struct RenderScene {
   struct Scratch { double x0 = 0, y0 = 0, x1 = 0, y1 = 0, width = 0.05, grey = 90; };
   std::vector<Circle> distractor_circles;
   std::vector<Scratch> scratches;
+  // Further drilled holes through the plate (a plate of holes for the hand-eye): centre on the
+  // surface z = 0 and radius, target frame mm. Each goes through the target's plate thickness
+  // and images like the target hole (void and wall greys of its polarity). They must not overlap.
+  struct Bore { double x = 0, y = 0, radius = 1; };
+  std::vector<Bore> bores;
   bool draw_target = true;
 };
 
