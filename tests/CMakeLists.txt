@@ -30,6 +30,17 @@ set(CELLALIGN_SOLVER_BENCH_TRIALS 5000 CACHE STRING "trials of the solver accura
 add_test(NAME solver_accuracy_bars COMMAND bench_solver_accuracy ${CELLALIGN_SOLVER_BENCH_TRIALS} 1)
 set_tests_properties(solver_accuracy_bars PROPERTIES TIMEOUT 900)
 
+# The detector's bars (issue 16): in each tilt bin ring RMS <= 0.02 px, hole RMS <= 0.04 px, no
+# good target refused, per-axis RMS over the mean reported sigma in 0.67..1.5; no false detection
+# on the distractor frames as a ring or as a hole. The bench's fixed set of 16 frames per kind and
+# bin and 20 distractor frames (about 3 minutes); the ASan build runs the first fixed set of 8 and
+# 10 (the same bars, which that set also meets in the normal build: docs/detection.md).
+set(CELLALIGN_DETECTION_BENCH_PER_BIN 16 CACHE STRING "frames per kind and tilt bin of the detection ctest")
+set(CELLALIGN_DETECTION_BENCH_DISTRACTORS 20 CACHE STRING "distractor frames of the detection ctest")
+add_test(NAME detection_bars COMMAND bench_detection --per-bin ${CELLALIGN_DETECTION_BENCH_PER_BIN}
+  --distractors ${CELLALIGN_DETECTION_BENCH_DISTRACTORS} --no-baselines)
+set_tests_properties(detection_bars PROPERTIES TIMEOUT 1800)
+
 # Board detection on the paper camera's full-size frames: every frame decided in <= 2 s, three
 # timed runs each (a timing bar: label timing, run alone after the rest).
 add_test(NAME board_detection_full_size COMMAND bench_board_detection 3)

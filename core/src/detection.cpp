@@ -65,9 +65,12 @@ constexpr double kCos35 = 0.8191520442889918;
 constexpr double kSigmaScaleRing = 1.0;
 constexpr double kSigmaScaleHole = 2.0;
 // Holes refined by the grey-level profile model (fit_hole_profiles): its formal variance holds
-// the noise but not the remaining model error (texture, the normal's prior); calibrated on the
-// bench's 60 rendered frames (per-axis RMS error over the mean sigma 1.38 at 2.0).
-constexpr double kSigmaScaleHoleProfile = 2.8;
+// the noise but not the remaining model error (texture correlated along the profiles, the
+// normal's prior). Calibrated on `bench_detection --kinds hole --per-bin 48 --distractors 0
+// --no-baselines` (144 frames, 0-30 deg): per-axis RMS error over the mean sigma 0.57, 0.63 and
+// 0.48 in the three tilt bins at 2.8, geometric mean 0.556, so 2.8 x 0.556 = 1.6. Checked on
+// the bench's own set and the ctest's (docs/detection.md), which it was not fitted to.
+constexpr double kSigmaScaleHoleProfile = 1.6;
 constexpr double kSigmaFloorPx = 0.004;
 
 std::string fmt(double v, int digits = 3) {
@@ -959,11 +962,16 @@ std::optional<HoleFit> fit_hole_with_normal(const std::vector<Eigen::Vector2d>& 
 // covers half the circle smoothly, and the circle fit turns it into a shift. So the last stage
 // models the profiles as the renderer's geometry makes them: along a profile line p + s d
 // (undistorted px, s outward) the grey is
-//   m(s) = alpha + kappa (rho T(s) + (1 - rho) T(s) B(s)),  T = Phi((s1 - s) / w),  B = Phi((s2 - s) / w),
-// T the blurred indicator of "inside the surface circle" and B of "inside the image of the
-// bottom circle" (the bore's far end): alpha is the plate, kappa the plate-to-void contrast and
-// rho the wall's share of it; where the bottom circle's image reaches beyond the surface edge
-// (the near side) T B = T and the profile is a single step. rho is one for the whole bore: with
+//   m(s) = alpha + kappa (rho T(s) + (1 - rho) V(s)),  T = Phi((s1 - s) / w),  V = Phi((min(s1, s2) - s) / w),
+// T the blurred indicator of "inside the surface circle" and V of "inside both it and the image
+// of the bottom circle" (the bore's far end: the void seen through the bore): alpha is the
+// plate, kappa the plate-to-void contrast and rho the wall's share of it. Along the line both
+// regions are half-lines s < s1 and s < s2, so their intersection is s < min(s1, s2) and its
+// blur is V; the product T B of the two blurred indicators (B = Phi((s2 - s) / w)) is not: where
+// the wall is thinner than the blur (near-frontal views, and the ends of every crescent) it
+// darkens the edge as if the void began inside it (T B = Phi^2 at s1 = s2), and the fit then
+// pulled the centre by a quarter pixel at 1.5 deg of tilt. Where the bottom circle's image
+// reaches beyond the surface edge (the near side) V = T and the profile is a single step. rho is one for the whole bore: with
 // a free wall level per profile a single step could be explained by either circle, and the
 // bottom circle would take over the surface edge. s1 is where the line meets the
 // surface circle (centre C, radius R, normal n: circle_conic_px), s2 where it meets the bottom
@@ -971,9 +979,10 @@ std::optional<HoleFit> fit_hole_with_normal(const std::vector<Eigen::Vector2d>& 
 // and on a normal known to 2 degrees only). Unknowns: C, D (mm, camera frame), log w and rho
 // shared, (alpha, kappa) per profile (uneven light, texture). Least squares on the samples
 // r = I - m, Gauss-Newton with Levenberg damping; the per-profile levels are eliminated by the
-// Schur complement. With E = rho + (1 - rho) B:
-//   dm/ds1 = kappa E phi(z1) / w,  dm/ds2 = kappa (1 - rho) T phi(z2) / w,  dm/drho = kappa T (1 - B),
-//   dm/dlog w = -kappa (E phi(z1) z1 + (1 - rho) T phi(z2) z2),  z_k = (s_k - s) / w,
+// Schur complement. With z_k = (s_k - s) / w and zv the one of min(s1, s2):
+//   dm/ds1 = kappa (rho + (1 - rho) [s1 <= s2]) phi(z1) / w,  dm/ds2 = kappa (1 - rho) [s2 < s1] phi(z2) / w,
+//   dm/drho = kappa (T - V),  dm/dlog w = -kappa (rho phi(z1) z1 + (1 - rho) phi(zv) zv)
+// (min is not differentiable at s1 = s2; either side's derivative serves Gauss-Newton there),
 // and ds1/dC, ds2/dD by differences of the line-conic intersection. The centre's image is K C.
 // Phi and phi by table (linear interpolation at 1/128 steps over |z| <= 8: error below 2e-6,
 // against 20-40 ns per std::erf; the profile model evaluates a few hundred thousand).
@@ -1171,20 +1180,54 @@ std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& 
     }
     return x;
   };
-  struct Basis {
-    double T, B, pT, pB, z1, z2;
+  // The model's shape at sample j of profile i per unit of kappa, and its derivatives by s1, s2,
+  // log w and rho (the comment above fit_hole_profiles derives them).
+  struct Shape {
+    double f, ds1, ds2, dlogw, drho;
   };
   const NormalTable& nt = normal_table();
-  auto basis = [&](const Cross& x, std::size_t i, int j, double w) {
-    Basis q;
-    q.z1 = (x.s1[i] - j) / w;
-    nt.eval(q.z1, q.T, q.pT);
-    if (x.has2[i]) {
-      q.z2 = (x.s2[i] - j) / w;
-      nt.eval(q.z2, q.B, q.pB);
-    } else {
-      q.z2 = q.B = q.pB = 0;
+  // The first round fits the smooth product V = T B, the second the exact V from there: with
+  // min(s1, s2) the cost is flat in the bottom circle wherever it lies outside the surface
+  // circle, and from the 3-D circle fit's start (up to a pixel off at near-frontal views) the
+  // exact model alone can settle with the wall on the wrong side (0.78 px off, one frame in 48).
+  bool exact_void = false;
+  auto shape_at = [&](const Cross& x, std::size_t i, int j, double w, double rho) {
+    double T = 0, pT = 0;
+    const double z1 = (x.s1[i] - j) / w;
+    nt.eval(z1, T, pT);
+    // V: the void, inside both circles; none along a line that misses the bottom circle.
+    double V = 0, pV = 0, zv = 0;
+    bool void_from_s2 = false;
+    if (x.has2[i] && !exact_void) {
+      // The smooth stand-in of the first round, V = T B, and its derivatives.
+      double B = 0, pB = 0;
+      const double z2 = (x.s2[i] - j) / w;
+      nt.eval(z2, B, pB);
+      Shape q;
+      q.f = T * (rho + (1 - rho) * B);
+      q.ds1 = (rho + (1 - rho) * B) * pT / w;
+      q.ds2 = (1 - rho) * T * pB / w;
+      q.dlogw = -((rho + (1 - rho) * B) * pT * z1 + (1 - rho) * T * pB * z2);
+      q.drho = T * (1 - B);
+      return q;
     }
+    if (x.has2[i]) {
+      void_from_s2 = x.s2[i] < x.s1[i];
+      if (void_from_s2) {
+        zv = (x.s2[i] - j) / w;
+        nt.eval(zv, V, pV);
+      } else {
+        zv = z1;
+        V = T;
+        pV = pT;
+      }
+    }
+    Shape q;
+    q.f = rho * T + (1 - rho) * V;
+    q.ds1 = (rho * pT + (x.has2[i] && !void_from_s2 ? (1 - rho) * pT : 0.0)) / w;
+    q.ds2 = void_from_s2 ? (1 - rho) * pV / w : 0.0;
+    q.dlogw = -(rho * pT * z1 + (1 - rho) * pV * zv);
+    q.drho = T - V;
     return q;
   };
   auto sample = [&](std::size_t i, int j) { return ps.I[i * per + static_cast<std::size_t>(j - ps.lo)]; };
@@ -1200,8 +1243,7 @@ std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& 
       // Closed-form 2 x 2 least squares for y = alpha + kappa f.
       double sf = 0, sff = 0, sy = 0, sfy = 0, syy = 0;
       for (int j = ps.lo; j <= ps.hi; ++j) {
-        const Basis q = basis(x, i, j, w);
-        const double f = q.T * (rho + (1 - rho) * q.B);
+        const double f = shape_at(x, i, j, w, rho).f;
         const double y = sample(i, j);
         shape[static_cast<std::size_t>(j - ps.lo)] = f;
         sf += f;
@@ -1284,12 +1326,10 @@ std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& 
         Eigen::Vector2d ai = Eigen::Vector2d::Zero();
         const double kappa = st.lev[i](1);
         for (int j = ps.lo; j <= ps.hi; ++j) {
-          const Basis q = basis(x, i, j, w);
-          const double E = rho + (1 - rho) * q.B;
-          const double r = sample(i, j) - (st.lev[i](0) + kappa * q.T * E);
-          const Eigen::Vector2d l(1.0, q.T * E);
-          const Eigen::Vector4d hv(kappa * E * q.pT / w, kappa * (1 - rho) * q.T * q.pB / w,
-                                   -kappa * (E * q.pT * q.z1 + (1 - rho) * q.T * q.pB * q.z2), kappa * q.T * (1 - q.B));
+          const Shape q = shape_at(x, i, j, w, rho);
+          const double r = sample(i, j) - (st.lev[i](0) + kappa * q.f);
+          const Eigen::Vector2d l(1.0, q.f);
+          const Eigen::Vector4d hv(kappa * q.ds1, kappa * q.ds2, kappa * q.dlogw, kappa * q.drho);
           A += l * l.transpose();
           Lh += l * hv.transpose();
           H += hv * hv.transpose();
@@ -1361,8 +1401,7 @@ std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& 
       if (!use[i]) continue;
       double ss = 0;
       for (int j = ps.lo; j <= ps.hi; ++j) {
-        const Basis q = basis(x, i, j, w);
-        const double r = sample(i, j) - (st.lev[i](0) + st.lev[i](1) * q.T * (st.rho + (1 - st.rho) * q.B));
+        const double r = sample(i, j) - (st.lev[i](0) + st.lev[i](1) * shape_at(x, i, j, w, st.rho).f);
         ss += r * r;
       }
       prms[i] = std::sqrt(ss / static_cast<double>(per));
@@ -1371,6 +1410,8 @@ std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& 
     const double med = median(kept);
     for (std::size_t i = 0; i < np; ++i)
       if (use[i] && prms[i] > 3 * med + 0.5) use[i] = 0;
+    exact_void = true;
+    lambda = 1e-3;
     cost = solve_levels(x, w, st.rho, st.lev) + prior_weight * st.tilt.squaredNorm();
   }
 

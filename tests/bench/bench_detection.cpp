@@ -5,6 +5,7 @@
 // Usage: bench_detection [--per-bin N=8] [--distractors N=100] [--repeats N=1] [--normal-error-deg D=2]
 //                        [--kinds ring,hole] [--good N=0] [--pairs N=0] [--no-baselines]
 //                        [--verbose (one line per frame; holes also with the exact normal)]
+//                        [--ablate (verbose, and each hole frame again without light gradient, texture, noise)]
 // Bars (exit 1 when one fails, the list printed at the end): in each tilt bin, ring RMS <= 0.02
 // px, hole RMS <= 0.04 px, no good target refused, per-axis RMS over the mean reported sigma
 // within 0.67..1.5; 0 false detections as a ring and as a hole on the distractor frames.
@@ -298,10 +299,38 @@ FalseDetections false_detections(bool ring, int frames, bool baselines, std::mt1
   return out;
 }
 
+// --ablate: the same hole frame rendered again without one of what a clean render leaves out
+// (uneven light, texture, noise), each detected with the exact normal, so that a frame's error
+// can be traced to the part of the scene the detector's model does not describe.
+void print_ablation(const RenderScene& scene, const DetectionOptions& exact) {
+  struct Variant { const char* name; RenderScene scene; };
+  std::vector<Variant> variants;
+  variants.push_back({"no light gradient", scene});
+  variants.back().scene.light_gradient = 0;
+  variants.push_back({"no texture", scene});
+  variants.back().scene.texture = false;
+  variants.push_back({"no noise", scene});
+  variants.back().scene.noise_grey = 0;
+  variants.push_back({"clean", scene});
+  variants.back().scene.light_gradient = 0;
+  variants.back().scene.texture = false;
+  variants.back().scene.noise_grey = 0;
+  variants.push_back({"clean, blur 0.5 px", variants.back().scene});
+  variants.back().scene.blur_sigma_px = 0.5;
+  variants.push_back({"clean, 16-fold supersampling", variants[variants.size() - 2].scene});
+  variants.back().scene.supersample = 16;
+  for (const Variant& v : variants) {
+    const RenderedFrame f = render_frame(v.scene);
+    const DetectionReport r = detect_target(f.image.view(), exact);
+    if (r.ok()) std::printf("\n      %s: error %.4f px", v.name, (r.targets[0].centre_px - f.true_centre_px).norm());
+    else std::printf("\n      %s: refused (%s)", v.name, to_string(r.status));
+  }
+}
+
 int main(int argc, char** argv) {
   int per_bin = 8, distractor_frames = 100, repeats = 1, good_frames = 0, pair_frames = 0;
   double normal_error_deg = 2.0;
-  bool rings = true, holes = true, verbose = false, baselines = true;
+  bool rings = true, holes = true, verbose = false, baselines = true, ablate = false;
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     const bool has = i + 1 < argc;
@@ -312,6 +341,7 @@ int main(int argc, char** argv) {
     else if (a == "--pairs" && has) pair_frames = std::max(0, std::atoi(argv[++i]));
     else if (a == "--normal-error-deg" && has) normal_error_deg = std::atof(argv[++i]);
     else if (a == "--verbose") verbose = true;
+    else if (a == "--ablate") verbose = ablate = true;
     else if (a == "--no-baselines") baselines = false;
     else if (a == "--kinds" && has) {
       const std::string k = argv[++i];
@@ -319,7 +349,7 @@ int main(int argc, char** argv) {
       holes = k.find("hole") != std::string::npos;
     } else {
       std::fprintf(stderr, "usage: bench_detection [--per-bin N=8] [--distractors N=100] [--repeats N=1] "
-                           "[--normal-error-deg D=2] [--kinds ring,hole] [--good N=0] [--pairs N=0] [--no-baselines] [--verbose]\n");
+                           "[--normal-error-deg D=2] [--kinds ring,hole] [--good N=0] [--pairs N=0] [--no-baselines] [--verbose] [--ablate]\n");
       return 2;
     }
   }
@@ -368,6 +398,7 @@ int main(int argc, char** argv) {
             exact.plane_normal_camera = plane_normal_in_camera(scene);
             const DetectionReport re = detect_target(f.image.view(), exact);
             if (re.ok()) std::printf("; exact normal: error %.4f px, sigma %.4f px", (re.targets[0].centre_px - f.true_centre_px).norm(), re.targets[0].sigma_px);
+            if (ablate) print_ablation(scene, exact);
           }
           std::printf("\n");
         }
