@@ -408,6 +408,18 @@ void validate(const RenderScene& scene) {
     check_finite(b.y, "bores.y");
     if (!std::isfinite(b.radius) || !(b.radius > 0.0)) fail("bores.radius: expected a positive radius, got " + std::to_string(b.radius));
   }
+  // A bore inside another would render as neither (the first that contains a point wins).
+  for (std::size_t a = 0; a < scene.bores.size(); ++a) {
+    const RenderScene::Bore& p = scene.bores[a];
+    const bool target_hole = scene.draw_target && scene.target.kind == TargetModel::Kind::hole;
+    if (target_hole && std::hypot(p.x, p.y) < p.radius + radii[0]) fail("bores[" + std::to_string(a) + "] overlaps the target hole");
+    for (std::size_t b = a + 1; b < scene.bores.size(); ++b) {
+      const RenderScene::Bore& q = scene.bores[b];
+      if (std::hypot(p.x - q.x, p.y - q.y) < p.radius + q.radius) {
+        fail("bores[" + std::to_string(a) + "] and bores[" + std::to_string(b) + "] overlap");
+      }
+    }
+  }
   if (!scene.bores.empty() && (!std::isfinite(scene.target.plate_thickness_mm) || scene.target.plate_thickness_mm < 0.0)) {
     fail("target.plate_thickness_mm (the bores' depth): expected a non-negative thickness, got " +
          std::to_string(scene.target.plate_thickness_mm));

@@ -109,6 +109,7 @@ HandEyePlateImagesReport calibrate_unguarded(std::span<const ImageView> images, 
     return rep;
   }
   std::vector<std::vector<Eigen::Vector2d>> detections;
+  detections.reserve(rep.images.size());
   for (const PlateImageHoles& img : rep.images) detections.push_back(img.first_px);
   rep.first = calibrate_hand_eye_from_plate(detections, o.hand_eye);
   rep.hand_eye = rep.first;
@@ -125,9 +126,19 @@ HandEyePlateImagesReport calibrate_unguarded(std::span<const ImageView> images, 
   if (rep.holes_corrected == 0) return rep;
 
   std::vector<std::vector<std::optional<Eigen::Vector2d>>> pixels;
+  pixels.reserve(rep.images.size());
   for (const PlateImageHoles& img : rep.images) pixels.push_back(img.hole_px);
-  rep.hand_eye = calibrate_hand_eye_from_plate_matched(pixels, o.hand_eye);
-  rep.hand_eye.matches = rep.first.matches;  // indices into the first pass's detections
+  HandEyeReport corrected = calibrate_hand_eye_from_plate_matched(pixels, o.hand_eye);
+  if (!corrected.ok()) {
+    // The first solve stands; the correction is an improvement, not a condition.
+    rep.hand_eye.warnings.push_back("the solve from the perspective-corrected centres failed (" + corrected.reason +
+                                    "): the uncorrected solve is reported");
+    return rep;
+  }
+  corrected.matches = rep.first.matches;  // indices into the first pass's detections (PlateImageHoles::first_px)
+  // The matching's warnings (holes not found in an image) hold for the corrected solve too.
+  corrected.warnings.insert(corrected.warnings.begin(), rep.first.warnings.begin(), rep.first.warnings.end());
+  rep.hand_eye = std::move(corrected);
   return rep;
 }
 

@@ -146,5 +146,37 @@ TEST(CalibrationHandEyeDrilledPlate, RendererKeepsTheGivenCentresOnTheirPlane) {
   EXPECT_THROW(render_drilled_plate(scene), std::invalid_argument);
 }
 
+// Bad input is bad input, named by the image's index; nothing is solved from it.
+TEST(CalibrationHandEyeDrilledPlate, WrongSizeOrEmptyImageIsBadInput) {
+  HandEyePlateImagesOptions o;
+  o.hand_eye.camera = paper_scene_camera();
+  for (std::size_t k = 0; k < 9; ++k) o.hand_eye.plate.holes.push_back({std::to_string(k + 1), table2_holes()[k]});
+  o.hand_eye.plate.target.kind = TargetModel::Kind::hole;
+  o.hand_eye.plate.target.edge_radii_mm = {1.0};
+  GreyImage small;
+  small.width = 640;
+  small.height = 480;
+  small.pixels.assign(640u * 480u, 128);
+  GreyImage blank;
+  blank.width = o.hand_eye.camera.width;
+  blank.height = o.hand_eye.camera.height;
+  blank.pixels.assign(static_cast<std::size_t>(blank.width) * static_cast<std::size_t>(blank.height), 128);
+  for (const GreyImage* img : {&small, &blank}) {
+    const std::vector<ImageView> views = {img->view()};
+    const HandEyePlateImagesReport r = calibrate_hand_eye_from_plate_images(views, o);
+    EXPECT_EQ(r.hand_eye.status, CalibrationStatus::bad_input);
+    EXPECT_EQ(r.hand_eye.reason.rfind("image 0:", 0), 0u) << r.hand_eye.reason;
+    EXPECT_EQ(r.holes_corrected, 0u);
+  }
+}
+
+TEST(CalibrationHandEyeDrilledPlate, OverlappingBoresAreRefused) {
+  DrilledPlateScene scene;
+  scene.camera = paper_scene_camera();
+  scene.camera_from_flange = camera_from_flange_tilted(6.0, -4.0);
+  scene.holes_flange = {{0, 0, 200}, {1.5, 0, 200}, {0, 10, 200}};  // 1 mm radius, 1.5 mm apart
+  EXPECT_THROW(render_drilled_plate(scene), std::invalid_argument);
+}
+
 }  // namespace
 }  // namespace cellalign

@@ -249,14 +249,13 @@ TEST(Detection, HoleAccuracyWithPlaneNormal) {
   }
   std::printf("HOLE (normal within 2 deg): RMS %.4f px, max %.4f px; uncorrected RMS %.4f px, max %.4f; per-axis RMS / mean sigma = %.2f\n",
               st.rms(), st.max, uncorrected.rms(), uncorrected.max, st.rms_axis() / st.mean_sigma());
-  // Achieved (grey-level profile model after the 3-D circle fit): 0.056 px RMS, 0.197 px max;
-  // before it 0.168 / 0.57. The two worst are fronto-parallel frames (tilt 0, near the optical
-  // axis: 0.135 and 0.197 px), where the wall shows as a crescent of 0 to 2.4 px and the bore's
-  // depth and the normal's small error are hard to tell apart. Elsewhere 0.003..0.035 px.
-  EXPECT_LE(st.rms(), 0.08);
-  EXPECT_LE(st.max, 0.25);
-  // The reported sigma is honest within a factor 3 here (per-axis RMS over mean sigma).
-  EXPECT_LT(st.rms_axis() / st.mean_sigma(), 3.0);
+  // The bars for holes: RMS <= 0.04 px, the reported sigma within 0.67..1.5 of the
+  // per-axis RMS. Achieved (2026-12-23, the exact void model): 0.0198 px RMS, 0.0438 max, ratio
+  // 1.09; before it 0.056 / 0.197, the two worst fronto-parallel (docs/detection.md).
+  EXPECT_LE(st.rms(), 0.04);
+  EXPECT_LE(st.max, 0.1);
+  EXPECT_GE(st.rms_axis() / st.mean_sigma(), 0.67);
+  EXPECT_LE(st.rms_axis() / st.mean_sigma(), 1.5);
 }
 
 TEST(Detection, SixteenBitFrame) {

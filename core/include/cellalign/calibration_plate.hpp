@@ -36,7 +36,9 @@ struct PlateImageHoles {
 };
 
 struct HandEyePlateImagesReport {
-  HandEyeReport hand_eye;  // the final solve (from the corrected centres where there are any)
+  // The final solve: from the corrected centres where there are any, else (or when that solve
+  // fails, with a warning) the first. Its `matches` index each image's first_px.
+  HandEyeReport hand_eye;
   HandEyeReport first;     // the solve from the uncorrected centres
   std::vector<PlateImageHoles> images;
   Eigen::Vector3d normal_flange = Eigen::Vector3d::UnitZ();  // best-fit plate normal, towards the camera
@@ -48,7 +50,9 @@ struct HandEyePlateImagesReport {
 
 // `images[i]` is image i of the messages ("image i: ..."). An image of the wrong size, or one
 // where no hole is found, is bad input; a failed second detection keeps the first centres and
-// says so in that image's note. Never throws (bad_alloc aside).
+// says so in that image's note. The normal corrects drilled holes through the detector's hole
+// model and one-edge targets (flat discs) by the pole of the plate's vanishing line
+// (detection.hpp). Never throws (bad_alloc aside).
 HandEyePlateImagesReport calibrate_hand_eye_from_plate_images(std::span<const ImageView> images,
                                                               const HandEyePlateImagesOptions& options) noexcept;
 

@@ -37,7 +37,8 @@ struct RenderScene {
   std::vector<Scratch> scratches;
   // Further drilled holes through the plate (a plate of holes for the hand-eye): centre on the
   // surface z = 0 and radius, target frame mm. Each goes through the target's plate thickness
-  // and images like the target hole (void and wall greys of its polarity). They must not overlap.
+  // and images like the target hole (void and wall greys of its polarity). Overlapping bores (or a
+  // bore over the drawn target hole) are refused.
   struct Bore { double x = 0, y = 0, radius = 1; };
   std::vector<Bore> bores;
   bool draw_target = true;
