@@ -43,7 +43,8 @@ if(CELLALIGN_BUILD_TESTS)
   find_package(benchmark REQUIRED)
   add_subdirectory(tests)
   if(CELLALIGN_CTEST_TARGETS_ONLY)
-    foreach(target bench_solve_time bench_minimal_solvers bench_detection_speed bench_render bench_board_detection
+    # bench_detection is a ctest (detection_bars) that the ASan stage leaves out (.ci/hardening).
+    foreach(target bench_solve_time bench_minimal_solvers bench_detection bench_detection_speed bench_render bench_board_detection
                    bench_camera_link bench_rsi_latency bench_plc_server bench_pose_log bench_modbus_pose
                    bench_plc_job bench_plc_poll soak_cell)
       if(TARGET ${target})

@@ -69,7 +69,7 @@ constexpr double kSigmaScaleHole = 2.0;
 // normal's prior). Calibrated on `bench_detection --kinds hole --per-bin 48 --distractors 0
 // --no-baselines` (144 frames, 0-30 deg): per-axis RMS error over the mean sigma 0.57, 0.63 and
 // 0.48 in the three tilt bins at 2.8, geometric mean 0.556, so 2.8 x 0.556 = 1.6. Checked on
-// the detection_bars ctest's sets (rings drawn first, so other frames; docs/detection.md).
+// the detection_bars ctest's set (rings drawn first, so other frames; docs/detection.md).
 constexpr double kSigmaScaleHoleProfile = 1.6;
 constexpr double kSigmaFloorPx = 0.004;
 
