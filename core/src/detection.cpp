@@ -1234,7 +1234,6 @@ std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& 
   // Levels by linear least squares for a given geometry; returns the cost.
   // Levels by linear least squares for a given geometry; returns the cost. `stride` > 1 uses
   // every stride-th profile only (the choice of a start).
-  std::vector<double> shape(per);
   auto solve_levels = [&](const Cross& x, double w, double rho, std::vector<Eigen::Vector2d>& lev, std::size_t stride = 1) {
     double cost = 0;
     lev.assign(np, Eigen::Vector2d::Zero());
@@ -1245,7 +1244,6 @@ std::optional<ProfileModelFit> fit_hole_profiles(const Setup& s, const HoleFit& 
       for (int j = ps.lo; j <= ps.hi; ++j) {
         const double f = shape_at(x, i, j, w, rho).f;
         const double y = sample(i, j);
-        shape[static_cast<std::size_t>(j - ps.lo)] = f;
         sf += f;
         sff += f * f;
         sy += y;
