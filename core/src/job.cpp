@@ -10,50 +10,6 @@
 
 namespace cellalign {
 
-const char* to_string(ResultCode code) noexcept {
-  switch (code) {
-    case ResultCode::ok: return "OK";
-    case ResultCode::bad_command: return "BAD_COMMAND";
-    case ResultCode::busy: return "BUSY";
-    case ResultCode::no_job: return "NO_JOB";
-    case ResultCode::unknown_point: return "UNKNOWN_POINT";
-    case ResultCode::camera_unavailable: return "CAMERA_UNAVAILABLE";
-    case ResultCode::capture_timeout: return "CAPTURE_TIMEOUT";
-    case ResultCode::target_not_found: return "TARGET_NOT_FOUND";
-    case ResultCode::multiple_targets: return "MULTIPLE_TARGETS";
-    case ResultCode::robot_moving: return "ROBOT_MOVING";
-    case ResultCode::pose_stale: return "POSE_STALE";
-    case ResultCode::not_enough_data: return "NOT_ENOUGH_DATA";
-    case ResultCode::solve_failed: return "SOLVE_FAILED";
-    case ResultCode::out_of_tolerance: return "OUT_OF_TOLERANCE";
-    case ResultCode::internal: return "INTERNAL";
-    case ResultCode::storage_failed: return "STORAGE_FAILED";
-  }
-  return "UNKNOWN";
-}
-
-const char* to_string(PlcStateValue state) noexcept {
-  switch (state) {
-    case PlcStateValue::starting: return "STARTING";
-    case PlcStateValue::idle: return "IDLE";
-    case PlcStateValue::busy: return "BUSY";
-    case PlcStateValue::ready: return "READY";
-    case PlcStateValue::error: return "ERROR";
-    case PlcStateValue::fault: return "FAULT";
-  }
-  return "UNKNOWN";
-}
-
-const char* to_string(Verdict verdict) noexcept {
-  switch (verdict) {
-    case Verdict::none: return "none";
-    case Verdict::ok: return "OK";
-    case Verdict::warn: return "WARN";
-    case Verdict::fail: return "FAIL";
-  }
-  return "unknown";
-}
-
 const char* to_string(JobOperation op) noexcept {
   switch (op) {
     case JobOperation::none: return "none";
@@ -234,37 +190,38 @@ PlcStateValue JobMachine::state(bool links_ok) const noexcept {
 
 PlcStateRegisters JobMachine::registers(std::uint16_t heartbeat, std::uint16_t link_flags, bool links_ok,
                                         WordOrder order) const noexcept {
+  using namespace plc::state_reg;
   PlcStateRegisters r{};
   auto u16 = [](std::size_t v) { return static_cast<std::uint16_t>(std::min<std::size_t>(v, 0xFFFF)); };
-  r[0] = static_cast<std::uint16_t>(state(links_ok));
-  r[1] = ack_request_id_;
-  r[2] = static_cast<std::uint16_t>(result_code_);
-  r[3] = heartbeat;
-  r[4] = has_job_ ? job_number_ : 0;
-  r[5] = u16(captures_.size());
-  r[6] = u16(points_covered());
-  r[7] = link_flags;
+  r[kState] = static_cast<std::uint16_t>(state(links_ok));
+  r[kAckRequestId] = ack_request_id_;
+  r[kResultCode] = static_cast<std::uint16_t>(result_code_);
+  r[kHeartbeat] = heartbeat;
+  r[kJobNumber] = has_job_ ? job_number_ : 0;
+  r[kImagesInJob] = u16(captures_.size());
+  r[kPointsCovered] = u16(points_covered());
+  r[kLinkFlags] = link_flags;
   const float nan = std::nanf("");
-  encode_f32(last_pixel_ ? static_cast<float>(last_pixel_->x()) : nan, order, &r[8]);
-  encode_f32(last_pixel_ ? static_cast<float>(last_pixel_->y()) : nan, order, &r[10]);
-  r[12] = static_cast<std::uint16_t>(std::clamp(std::lround(last_quality_ * 1000.0), 0L, 1000L));
+  encode_f32(last_pixel_ ? static_cast<float>(last_pixel_->x()) : nan, order, &r[kLastU]);
+  encode_f32(last_pixel_ ? static_cast<float>(last_pixel_->y()) : nan, order, &r[kLastV]);
+  r[kLastQuality] = static_cast<std::uint16_t>(std::clamp(std::lround(last_quality_ * 1000.0), 0L, 1000L));
   if (result_) {
     const JobResult& x = *result_;
     const KukaPose& k = x.base_from_workpiece_kuka;
-    encode_f32(static_cast<float>(k.x), order, &r[20]);
-    encode_f32(static_cast<float>(k.y), order, &r[22]);
-    encode_f32(static_cast<float>(k.z), order, &r[24]);
-    encode_f32(static_cast<float>(k.a), order, &r[26]);
-    encode_f32(static_cast<float>(k.b), order, &r[28]);
-    encode_f32(static_cast<float>(k.c), order, &r[30]);
-    encode_f32(static_cast<float>(x.rms_px), order, &r[32]);
-    encode_f32(static_cast<float>(x.predicted_error_mm), order, &r[34]);
-    r[36] = x.used_observations;
-    r[37] = x.rejected_observations;
-    r[38] = static_cast<std::uint16_t>(x.verdict);
-    r[40] = x.worst_observation;
+    encode_f32(static_cast<float>(k.x), order, &r[kX]);
+    encode_f32(static_cast<float>(k.y), order, &r[kY]);
+    encode_f32(static_cast<float>(k.z), order, &r[kZ]);
+    encode_f32(static_cast<float>(k.a), order, &r[kA]);
+    encode_f32(static_cast<float>(k.b), order, &r[kB]);
+    encode_f32(static_cast<float>(k.c), order, &r[kC]);
+    encode_f32(static_cast<float>(x.rms_px), order, &r[kRmsPx]);
+    encode_f32(static_cast<float>(x.predicted_error_mm), order, &r[kPredictedErrorMm]);
+    r[kUsedObservations] = x.used_observations;
+    r[kRejectedObservations] = x.rejected_observations;
+    r[kVerdict] = static_cast<std::uint16_t>(x.verdict);
+    r[kWorstObservation] = x.worst_observation;
   }
-  r[39] = result_sequence_;
+  r[kResultSequence] = result_sequence_;
   return r;
 }
 

@@ -301,13 +301,21 @@ class Plc {
   // Writes the command and its parameters, then a new request_id; waits for the acknowledgement.
   ResultCode run(PlcCommandCode command, std::uint16_t point, std::uint16_t job, std::chrono::seconds timeout) {
     const std::uint16_t id = ++request_id_;
-    const std::uint16_t params[] = {static_cast<std::uint16_t>(command), 0, point, job};
-    if (modbus_write_registers(ctx_, 0, 4, params) != 4 || modbus_write_register(ctx_, 1, id) != 1)
+    // The command block up to job_number with request_id 0, then the new request_id alone.
+    using namespace plc::command_reg;
+    std::uint16_t params[kJobNumber + 1] = {};
+    params[kCommand] = static_cast<std::uint16_t>(command);
+    params[kPointNumber] = point;
+    params[kJobNumber] = job;
+    constexpr int n = static_cast<int>(kJobNumber + 1);
+    if (modbus_write_registers(ctx_, kCommand, n, params) != n || modbus_write_register(ctx_, kRequestId, id) != 1)
       throw std::runtime_error(std::string("PLC write failed: ") + modbus_strerror(errno));
     const auto deadline = std::chrono::steady_clock::now() + timeout;
     while (std::chrono::steady_clock::now() < deadline) {
       const PlcStateRegisters s = state();
-      if (s[1] == id && s[0] != static_cast<std::uint16_t>(PlcStateValue::busy)) return static_cast<ResultCode>(s[2]);
+      using namespace plc::state_reg;
+      if (s[kAckRequestId] == id && s[kState] != static_cast<std::uint16_t>(PlcStateValue::busy))
+        return static_cast<ResultCode>(s[kResultCode]);
       std::this_thread::sleep_for(20ms);
     }
     throw std::runtime_error("no acknowledgement of request " + std::to_string(id));
@@ -326,7 +334,9 @@ bool wait_for_daemon(int port, ChildProcess& daemon, std::chrono::seconds timeou
       Plc plc(port);
       const PlcStateRegisters s = plc.state();
       // Up, and the camera and the robot pose link are seen.
-      if (s[0] != static_cast<std::uint16_t>(PlcStateValue::starting) && (s[7] & kLinkCameraOk) && (s[7] & kLinkPoseFresh))
+      using namespace plc::state_reg;
+      if (s[kState] != static_cast<std::uint16_t>(PlcStateValue::starting) && (s[kLinkFlags] & kLinkCameraOk) &&
+          (s[kLinkFlags] & kLinkPoseFresh))
         return true;
     } catch (const std::exception&) {
     }
@@ -463,16 +473,19 @@ int run_cell(const CellArgs& a) {
       code = plc.run(PlcCommandCode::capture, static_cast<std::uint16_t>(p + 1), 0, 20s);
       const PlcStateRegisters s = plc.state();
       std::fprintf(stderr, "CAPTURE point %zu: %-16s u %8.2f v %8.2f quality %.3f  (%u images, %u points)\n", p + 1,
-                     to_string(code), static_cast<double>(decode_f32(&s[8], WordOrder::abcd)),
-                     static_cast<double>(decode_f32(&s[10], WordOrder::abcd)), s[12] / 1000.0, s[5], s[6]);
+                     to_string(code), static_cast<double>(decode_f32(&s[plc::state_reg::kLastU], WordOrder::abcd)),
+                     static_cast<double>(decode_f32(&s[plc::state_reg::kLastV], WordOrder::abcd)),
+                     s[plc::state_reg::kLastQuality] / 1000.0, s[plc::state_reg::kImagesInJob],
+                     s[plc::state_reg::kPointsCovered]);
       if (code != ResultCode::ok) ++refused;
     }
   }
   code = plc.run(PlcCommandCode::solve, 0, 0, 30s);
   const PlcStateRegisters s = plc.state();
   const double job_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - job_start).count();
-  const auto f = [&](int addr) { return static_cast<double>(decode_f32(&s[static_cast<std::size_t>(addr)], WordOrder::abcd)); };
-  const KukaPose got{f(20), f(22), f(24), f(26), f(28), f(30)};
+  using namespace plc::state_reg;
+  const auto f = [&](std::size_t addr) { return static_cast<double>(decode_f32(&s[addr], WordOrder::abcd)); };
+  const KukaPose got{f(kX), f(kY), f(kZ), f(kA), f(kB), f(kC)};
   // Errors at the locating points: the same comparison as `cellalign solve --truth`.
   const Transform published = transform_from_kuka(got);
   SolveProblem points_only;
@@ -482,14 +495,14 @@ int run_cell(const CellArgs& a) {
   const cellalign::daemon::CaptureRetryTotals retries = cellalign::daemon::read_capture_retries(job_dir);
   const double rms_mm = cmp.point_rms_mm, worst_mm = cmp.point_max_mm, dt = cmp.translation_mm, dr = cmp.rotation_deg;
   const json report = {{"result_code", to_string(code)},
-                       {"state", s[0]},
-                       {"verdict", s[38]},
-                       {"images", s[5]},
+                       {"state", s[kState]},
+                       {"verdict", s[kVerdict]},
+                       {"images", s[kImagesInJob]},
                        {"refused_captures", refused},
-                       {"used_observations", s[36]},
-                       {"rejected_observations", s[37]},
-                       {"rms_px", f(32)},
-                       {"predicted_error_mm", f(34)},
+                       {"used_observations", s[kUsedObservations]},
+                       {"rejected_observations", s[kRejectedObservations]},
+                       {"rms_px", f(kRmsPx)},
+                       {"predicted_error_mm", f(kPredictedErrorMm)},
                        {"published_kuka", {{"x", got.x}, {"y", got.y}, {"z", got.z}, {"a", got.a}, {"b", got.b}, {"c", got.c}}},
                        {"truth_kuka", {{"x", truth.x}, {"y", truth.y}, {"z", truth.z}, {"a", truth.a}, {"b", truth.b}, {"c", truth.c}}},
                        {"translation_error_mm", dt},
@@ -508,7 +521,8 @@ int run_cell(const CellArgs& a) {
     std::printf("\nSimulated cell: %zu points x %d images, fake GigE camera %s, robot simulator over RSI, PLC over Modbus TCP\n",
                 cell.session.points.size(), a.images_per_point, a.camera_address.c_str());
     std::printf("SOLVE: %s, verdict %u (1 OK, 2 WARN, 3 FAIL), %u used, %u rejected, rms %.3f px, predicted 3-sigma %.3f mm\n",
-                to_string(code), s[38], s[36], s[37], f(32), f(34));
+                to_string(code), s[kVerdict], s[kUsedObservations], s[kRejectedObservations], f(kRmsPx),
+                f(kPredictedErrorMm));
     std::printf("            %12s %12s %12s %10s %10s %10s\n", "X mm", "Y mm", "Z mm", "A deg", "B deg", "C deg");
     std::printf("published   %12.3f %12.3f %12.3f %10.4f %10.4f %10.4f\n", got.x, got.y, got.z, got.a, got.b, got.c);
     std::printf("truth       %12.3f %12.3f %12.3f %10.4f %10.4f %10.4f\n", truth.x, truth.y, truth.z, truth.a, truth.b, truth.c);

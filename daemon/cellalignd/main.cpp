@@ -377,7 +377,7 @@ int main(int argc, char** argv) {
       return 0;
     } catch (const std::exception& e) {
       std::fprintf(stderr, "%s\n", e.what());
-      return 78;
+      return cellalign::daemon::kExitConfig;
     }
   }
   return cellalign::daemon::run(config);

@@ -574,7 +574,7 @@ bool ModbusPlcServer::Impl::handle_adu(Connection& c, std::span<const std::uint8
     if (limited && r.unit_accepted) ++counters.rate_limited;
     if (write_fc && !c.writer && r.pdu.exception == ModbusException::illegal_function)
       ++counters.writes_refused;
-    if (r.pdu.written_mask != 0 && bank.command[4] != before[4])
+    if (r.pdu.written_mask != 0 && bank.command[plc::command_reg::kPlcHeartbeat] != before[plc::command_reg::kPlcHeartbeat])
       status.last_heartbeat_change_ns = now;
   }
   if (r.pdu.written_mask == 0) return true;
@@ -582,8 +582,8 @@ bool ModbusPlcServer::Impl::handle_adu(Connection& c, std::span<const std::uint8
     const std::lock_guard lock(command_mutex);
     command_mirror = bank.command;
   }
-  const std::uint16_t request_id = bank.command[1];
-  if ((r.pdu.written_mask & 0x02u) != 0 && request_id != 0 &&
+  const std::uint16_t request_id = bank.command[plc::command_reg::kRequestId];
+  if ((r.pdu.written_mask & (1u << plc::command_reg::kRequestId)) != 0 && request_id != 0 &&
       request_id != last_dispatched_request_id) {
     last_dispatched_request_id = request_id;
     {
@@ -591,8 +591,9 @@ bool ModbusPlcServer::Impl::handle_adu(Connection& c, std::span<const std::uint8
       ++counters.commands;
     }
     if (handler) {
-      const PlcCommand command{bank.command[0], bank.command[1], bank.command[2],
-                               bank.command[3], bank.command[4], now};
+      using namespace plc::command_reg;
+      const PlcCommand command{bank.command[kCommand], bank.command[kRequestId], bank.command[kPointNumber],
+                               bank.command[kJobNumber], bank.command[kPlcHeartbeat], now};
       try {
         handler(command);
       } catch (...) {

@@ -65,7 +65,7 @@ double timed(PlcClient& plc, PlcCommandCode command, std::uint16_t point, std::u
   for (;;) {
     const StateBlock s = plc.state();
     const double ms = std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
-    if (released_ms != nullptr && *released_ms < 0 && s.r[cellalign::daemon::kRegisterExposureDone] == id) *released_ms = ms;
+    if (released_ms != nullptr && *released_ms < 0 && s.r[cellalign::plc::state_reg::kExposureDoneRequestId] == id) *released_ms = ms;
     if (s.ack() == id && s.state() != static_cast<std::uint16_t>(PlcStateValue::busy)) {
       code = s.code();
       return ms;

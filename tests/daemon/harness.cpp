@@ -204,10 +204,11 @@ FrameError frame_error(const KukaPose& published, const SimulatedCell& cell) {
 
 // ---- PLC ---------------------------------------------------------------------------------------
 
-float StateBlock::f32(int addr) const { return decode_f32(&r[static_cast<std::size_t>(addr)], WordOrder::abcd); }
+float StateBlock::f32(std::size_t addr) const { return decode_f32(&r[addr], WordOrder::abcd); }
 
 KukaPose StateBlock::frame() const {
-  return {f32(20), f32(22), f32(24), f32(26), f32(28), f32(30)};
+  using namespace plc::state_reg;
+  return {f32(kX), f32(kY), f32(kZ), f32(kA), f32(kB), f32(kC)};
 }
 
 PlcClient::PlcClient(int port, std::chrono::milliseconds timeout, int unit_id) {
@@ -243,26 +244,31 @@ StateBlock PlcClient::state() {
 std::uint16_t PlcClient::send_raw(std::uint16_t command, std::uint16_t point, std::uint16_t job) {
   std::uint16_t id = ++request_id_;
   if (id == 0) id = request_id_ = 1;
-  const std::uint16_t params[] = {command, 0, point, job};
+  write_block(command, 0, point, job);
   // Parameters first (request_id 0 is never executed), then the new request_id.
-  if (modbus_write_registers(ctx_, 0, 4, params) != 4)
-    throw std::runtime_error(std::string("writing the command block failed: ") + modbus_strerror(errno));
   write_request_id(id);
   return id;
+}
+
+void PlcClient::write_block(std::uint16_t command, std::uint16_t request_id, std::uint16_t point, std::uint16_t job) {
+  // The command block up to job_number (plc_heartbeat is the PLC's own).
+  using namespace plc::command_reg;
+  std::uint16_t block[kJobNumber + 1] = {};
+  block[kCommand] = command;
+  block[kRequestId] = request_id;
+  block[kPointNumber] = point;
+  block[kJobNumber] = job;
+  constexpr int n = static_cast<int>(kJobNumber + 1);
+  if (modbus_write_registers(ctx_, kCommand, n, block) != n)
+    throw std::runtime_error(std::string("writing the command block failed: ") + modbus_strerror(errno));
 }
 
 std::uint16_t PlcClient::send(PlcCommandCode command, std::uint16_t point, std::uint16_t job) {
   return send_raw(static_cast<std::uint16_t>(command), point, job);
 }
 
-void PlcClient::write_block(std::uint16_t command, std::uint16_t request_id, std::uint16_t point, std::uint16_t job) {
-  const std::uint16_t block[] = {command, request_id, point, job};
-  if (modbus_write_registers(ctx_, 0, 4, block) != 4)
-    throw std::runtime_error(std::string("writing the command block failed: ") + modbus_strerror(errno));
-}
-
 void PlcClient::write_request_id(std::uint16_t id) {
-  if (modbus_write_register(ctx_, 1, id) != 1)
+  if (modbus_write_register(ctx_, plc::command_reg::kRequestId, id) != 1)
     throw std::runtime_error(std::string("writing request_id failed: ") + modbus_strerror(errno));
 }
 

@@ -97,16 +97,16 @@ FrameError frame_error(const KukaPose& published, const SimulatedCell& cell);
 
 struct StateBlock {
   PlcStateRegisters r{};
-  std::uint16_t state() const { return r[0]; }
-  std::uint16_t ack() const { return r[1]; }
-  std::uint16_t code() const { return r[2]; }
-  std::uint16_t job_number() const { return r[4]; }
-  std::uint16_t images() const { return r[5]; }
-  std::uint16_t points() const { return r[6]; }
-  std::uint16_t link_flags() const { return r[7]; }
-  float f32(int addr) const;  // ABCD
-  KukaPose frame() const;     // registers 20..31
-  std::uint16_t sequence() const { return r[39]; }
+  std::uint16_t state() const { return r[plc::state_reg::kState]; }
+  std::uint16_t ack() const { return r[plc::state_reg::kAckRequestId]; }
+  std::uint16_t code() const { return r[plc::state_reg::kResultCode]; }
+  std::uint16_t job_number() const { return r[plc::state_reg::kJobNumber]; }
+  std::uint16_t images() const { return r[plc::state_reg::kImagesInJob]; }
+  std::uint16_t points() const { return r[plc::state_reg::kPointsCovered]; }
+  std::uint16_t link_flags() const { return r[plc::state_reg::kLinkFlags]; }
+  float f32(std::size_t addr) const;  // ABCD
+  KukaPose frame() const;             // registers x..c
+  std::uint16_t sequence() const { return r[plc::state_reg::kResultSequence]; }
 };
 
 class PlcClient {

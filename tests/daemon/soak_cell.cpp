@@ -111,11 +111,11 @@ struct Poller {
           const StateBlock s = client.state();
           const auto t1 = SteadyClock::now();
           response_ms.push_back(std::chrono::duration<double, std::milli>(t1 - t0).count());
-          if (!heartbeat || *heartbeat != s.r[3]) {
+          if (!heartbeat || *heartbeat != s.r[plc::state_reg::kHeartbeat]) {
             if (heartbeat)
               max_heartbeat_gap_ms =
                   std::max(max_heartbeat_gap_ms, std::chrono::duration<double, std::milli>(t1 - changed).count());
-            heartbeat = s.r[3];
+            heartbeat = s.r[plc::state_reg::kHeartbeat];
             changed = t1;
           }
         } catch (const std::exception& e) {

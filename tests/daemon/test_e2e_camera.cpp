@@ -120,21 +120,21 @@ TEST(E2eCamera, TheRobotIsReleasedWhenTheFrameIsTakenBeforeTheAcknowledgement) {
   for (;;) {
     s = plc.state();
     if (s.ack() == id && s.state() != state(PlcStateValue::busy)) break;
-    if (s.r[daemon::kRegisterExposureDone] == id) released_while_busy = true;
+    if (s.r[plc::state_reg::kExposureDoneRequestId] == id) released_while_busy = true;
     ASSERT_LT(std::chrono::steady_clock::now(), deadline) << "no acknowledgement";
     std::this_thread::sleep_for(1ms);
   }
   EXPECT_EQ(s.code(), code(ResultCode::ok));
   // Detection and storing (about 100 ms here) follow the release: it is seen while BUSY.
   EXPECT_TRUE(released_while_busy);
-  EXPECT_EQ(s.r[daemon::kRegisterExposureDone], id);
+  EXPECT_EQ(s.r[plc::state_reg::kExposureDoneRequestId], id);
 
   // Refused before any frame (the pose stream silent): acknowledged, never released.
   cell.robot_command("silent on");
   plc.wait_flags([](std::uint16_t f) { return (f & kLinkPoseFresh) == 0; }, 5s);
   s = plc.run(PlcCommandCode::capture, point);
   EXPECT_EQ(s.code(), code(ResultCode::pose_stale));
-  EXPECT_EQ(s.r[daemon::kRegisterExposureDone], id);  // still the earlier capture's
+  EXPECT_EQ(s.r[plc::state_reg::kExposureDoneRequestId], id);  // still the earlier capture's
   cell.robot_command("silent off");
 }
 

@@ -41,17 +41,18 @@ void expect_good_result(const StateBlock& s, const KukaPose& truth_line, const S
   // The truth line of the cell says the same frame as the simulation the harness holds.
   const FrameError line_vs_cell = frame_error(truth_line, cell);
   EXPECT_LT(line_vs_cell.point_max_mm, 1e-3);
-  const double rms_px = s.f32(32), predicted = s.f32(34);
+  const double rms_px = s.f32(plc::state_reg::kRmsPx), predicted = s.f32(plc::state_reg::kPredictedErrorMm);
   EXPECT_GT(rms_px, 0.05);  // robot noise of 0.1 mm is ~3 px at 220 mm: never near zero
   EXPECT_LT(rms_px, 8.0);   // the WARN bar of the default tolerances
   EXPECT_GT(predicted, 0.05);
   EXPECT_LT(predicted, 1.5);  // the cell's warn_predicted_error_mm
   EXPECT_LT(e.point_max_mm, predicted) << "true point error outside the predicted 3 sigma";
-  EXPECT_EQ(s.r[36] + s.r[37], images);
-  EXPECT_LE(s.r[37], 2);
-  EXPECT_EQ(s.r[38], static_cast<std::uint16_t>(Verdict::ok));
-  EXPECT_GE(s.r[40], 1);
-  EXPECT_LE(s.r[40], images);
+  using namespace plc::state_reg;
+  EXPECT_EQ(s.r[kUsedObservations] + s.r[kRejectedObservations], images);
+  EXPECT_LE(s.r[kRejectedObservations], 2);
+  EXPECT_EQ(s.r[kVerdict], static_cast<std::uint16_t>(Verdict::ok));
+  EXPECT_GE(s.r[kWorstObservation], 1);
+  EXPECT_LE(s.r[kWorstObservation], images);
   std::printf("published %.3f %.3f %.3f %.4f %.4f %.4f; truth %.3f %.3f %.3f %.4f %.4f %.4f\n", got.x, got.y, got.z, got.a,
               got.b, got.c, truth_line.x, truth_line.y, truth_line.z, truth_line.a, truth_line.b, truth_line.c);
   std::printf("errors: points max %.3f rms %.3f mm, translation %.3f mm, rotation %.4f deg; rms %.3f px, predicted %.3f mm\n",

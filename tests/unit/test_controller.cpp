@@ -27,6 +27,9 @@
 namespace cellalign::daemon {
 namespace {
 
+namespace state_reg = plc::state_reg;
+
+
 namespace fs = std::filesystem;
 using nlohmann::json;
 
@@ -134,8 +137,8 @@ TEST_F(ControllerStorage, UnwritableJobDirectoryIsStorageFailedAndLosesNothing) 
   EXPECT_EQ(run(*c, PlcCommandCode::capture, 2), ResultCode::storage_failed);
   EXPECT_EQ(c->machine_snapshot().captures().size(), 1u);
   EXPECT_EQ(observations_on_disk(job), 1u);
-  EXPECT_EQ(c->registers(0)[0], static_cast<std::uint16_t>(PlcStateValue::error));
-  EXPECT_EQ(c->registers(0)[2], static_cast<std::uint16_t>(ResultCode::storage_failed));
+  EXPECT_EQ(c->registers(0)[state_reg::kState], static_cast<std::uint16_t>(PlcStateValue::error));
+  EXPECT_EQ(c->registers(0)[state_reg::kResultCode], static_cast<std::uint16_t>(ResultCode::storage_failed));
 
   // Fixed: the job carries on, and the persisted machine still says what the PLC saw.
   fs::remove(job / "frames");
@@ -145,8 +148,8 @@ TEST_F(ControllerStorage, UnwritableJobDirectoryIsStorageFailedAndLosesNothing) 
   JobStore again(config_.storage.state_directory, config_.storage.keep_jobs);
   auto restarted = controller(again);
   restarted->restore();
-  EXPECT_EQ(restarted->registers(0)[5], 2);
-  EXPECT_EQ(restarted->registers(0)[1], c->registers(0)[1]);
+  EXPECT_EQ(restarted->registers(0)[state_reg::kImagesInJob], 2);
+  EXPECT_EQ(restarted->registers(0)[state_reg::kAckRequestId], c->registers(0)[state_reg::kAckRequestId]);
 }
 
 // A real filesystem that fills up, then turns read-only, under a running job: a small tmpfs
@@ -200,7 +203,7 @@ TEST_F(ControllerStorage, FilesystemFullThenReadOnlyMidJobIsStorageFailedAndLose
   EXPECT_EQ(run(*c, PlcCommandCode::capture, 2), ResultCode::storage_failed);
   EXPECT_EQ(c->machine_snapshot().captures().size(), 1u);
   EXPECT_EQ(observations_on_disk(job), 1u);
-  EXPECT_EQ(c->registers(0)[2], static_cast<std::uint16_t>(ResultCode::storage_failed));
+  EXPECT_EQ(c->registers(0)[state_reg::kResultCode], static_cast<std::uint16_t>(ResultCode::storage_failed));
 
   // Space again: the job carries on.
   small.empty();
@@ -220,8 +223,8 @@ TEST_F(ControllerStorage, FilesystemFullThenReadOnlyMidJobIsStorageFailedAndLose
   JobStore again(state, 2);
   auto restarted = controller(again);
   restarted->restore();
-  EXPECT_EQ(restarted->registers(0)[5], 2);
-  EXPECT_EQ(restarted->registers(0)[4], 9);
+  EXPECT_EQ(restarted->registers(0)[state_reg::kImagesInJob], 2);
+  EXPECT_EQ(restarted->registers(0)[state_reg::kJobNumber], 9);
 
   ASSERT_TRUE(small.set_read_only(false));
   EXPECT_EQ(run(*c, PlcCommandCode::capture, 3), ResultCode::ok);

@@ -171,8 +171,8 @@ TEST_P(ControllerHoles, SolveCorrectsHoleCentresFromTheFirstSolve) {
   EXPECT_EQ(result["calibration_age"]["camera"]["age_days"], 45);
   EXPECT_EQ(result["calibration_age"]["hand_eye"]["age_days"], 10);
   EXPECT_EQ(result["tolerances"]["max_calibration_age_days"], 30.0);
-  EXPECT_EQ(c.registers(0)[kRegisterCameraCalibrationAge], 45);
-  EXPECT_EQ(c.registers(0)[kRegisterHandEyeCalibrationAge], 10);
+  EXPECT_EQ(c.registers(0)[plc::state_reg::kCameraCalibrationAgeDays], 45);
+  EXPECT_EQ(c.registers(0)[plc::state_reg::kHandEyeCalibrationAgeDays], 10);
   EXPECT_EQ(session_doc["camera"]["provenance"], config_.cell_template["camera"]["provenance"]);
   EXPECT_EQ(session_doc["hand_eye"]["provenance"], config_.cell_template["hand_eye"]["provenance"]);
 

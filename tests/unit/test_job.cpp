@@ -8,6 +8,9 @@
 namespace cellalign {
 namespace {
 
+namespace state_reg = plc::state_reg;
+
+
 PlcCommand command(PlcCommandCode code, std::uint16_t request_id, std::uint16_t point = 0, std::uint16_t job = 0) {
   PlcCommand c;
   c.command = static_cast<std::uint16_t>(code);
@@ -64,24 +67,24 @@ TEST(JobMachine, HandshakeOfAWholeJob) {
   EXPECT_EQ(m.state(true), PlcStateValue::ready);
   EXPECT_EQ(m.result_sequence(), 1);
   const PlcStateRegisters regs = m.registers(5, 0xF, true, WordOrder::abcd);
-  EXPECT_EQ(regs[0], 3);
-  EXPECT_EQ(regs[1], id);
-  EXPECT_EQ(regs[2], 0);
-  EXPECT_EQ(regs[3], 5);
-  EXPECT_EQ(regs[4], 42);
-  EXPECT_EQ(regs[5], 4);
-  EXPECT_EQ(regs[6], 4);
-  EXPECT_EQ(regs[7], 0xF);
-  EXPECT_FLOAT_EQ(decode_f32(&regs[20], WordOrder::abcd), 1.0f);
-  EXPECT_FLOAT_EQ(decode_f32(&regs[30], WordOrder::abcd), 6.0f);
-  EXPECT_EQ(regs[36], 4);
-  EXPECT_EQ(regs[38], 1);
-  EXPECT_EQ(regs[39], 1);
+  EXPECT_EQ(regs[state_reg::kState], 3);
+  EXPECT_EQ(regs[state_reg::kAckRequestId], id);
+  EXPECT_EQ(regs[state_reg::kResultCode], 0);
+  EXPECT_EQ(regs[state_reg::kHeartbeat], 5);
+  EXPECT_EQ(regs[state_reg::kJobNumber], 42);
+  EXPECT_EQ(regs[state_reg::kImagesInJob], 4);
+  EXPECT_EQ(regs[state_reg::kPointsCovered], 4);
+  EXPECT_EQ(regs[state_reg::kLinkFlags], 0xF);
+  EXPECT_FLOAT_EQ(decode_f32(&regs[state_reg::kX], WordOrder::abcd), 1.0f);
+  EXPECT_FLOAT_EQ(decode_f32(&regs[state_reg::kC], WordOrder::abcd), 6.0f);
+  EXPECT_EQ(regs[state_reg::kUsedObservations], 4);
+  EXPECT_EQ(regs[state_reg::kVerdict], 1);
+  EXPECT_EQ(regs[state_reg::kResultSequence], 1);
   // A further capture makes the result stale: READY goes back to IDLE, the registers stay.
   ASSERT_EQ(m.on_command(command(PlcCommandCode::capture, ++id, 5)).start, JobOperation::capture);
   m.finish_capture(ResultCode::ok, capture_of(4), Eigen::Vector2d(1, 2), 0.9);
   EXPECT_EQ(m.state(true), PlcStateValue::idle);
-  EXPECT_EQ(m.registers(0, 0, true, WordOrder::abcd)[39], 1);
+  EXPECT_EQ(m.registers(0, 0, true, WordOrder::abcd)[state_reg::kResultSequence], 1);
 }
 
 TEST(JobMachine, ImmediateRefusals) {
@@ -131,8 +134,8 @@ TEST(JobMachine, RefusedCaptureIsCountedNowhere) {
   EXPECT_EQ(m.captures().size(), 0u);
   EXPECT_EQ(m.state(true), PlcStateValue::error);
   const PlcStateRegisters regs = m.registers(0, 0, true, WordOrder::abcd);
-  EXPECT_EQ(regs[2], 7);
-  EXPECT_TRUE(std::isnan(decode_f32(&regs[8], WordOrder::abcd)));
+  EXPECT_EQ(regs[state_reg::kResultCode], 7);
+  EXPECT_TRUE(std::isnan(decode_f32(&regs[state_reg::kLastU], WordOrder::abcd)));
   // The next successful command clears the error state.
   ASSERT_EQ(m.on_command(command(PlcCommandCode::capture, 3, 3)).start, JobOperation::capture);
   m.finish_capture(ResultCode::ok, capture_of(2), Eigen::Vector2d(1, 2), 0.5);
@@ -142,7 +145,7 @@ TEST(JobMachine, RefusedCaptureIsCountedNowhere) {
 TEST(JobMachine, FaultWhenLinksDownAndIdle) {
   JobMachine m = machine_with_job();
   EXPECT_EQ(m.state(false), PlcStateValue::fault);
-  EXPECT_EQ(m.registers(0, 0, false, WordOrder::abcd)[0], 5);
+  EXPECT_EQ(m.registers(0, 0, false, WordOrder::abcd)[state_reg::kState], 5);
 }
 
 TEST(JobMachine, FailedSolveClearsTheResult) {
@@ -156,8 +159,8 @@ TEST(JobMachine, FailedSolveClearsTheResult) {
   EXPECT_FALSE(m.result().has_value());
   EXPECT_EQ(m.result_sequence(), 0);
   const PlcStateRegisters regs = m.registers(0, 0, true, WordOrder::abcd);
-  EXPECT_EQ(regs[38], 0);
-  EXPECT_EQ(regs[2], 12);
+  EXPECT_EQ(regs[state_reg::kVerdict], 0);
+  EXPECT_EQ(regs[state_reg::kResultCode], 12);
 }
 
 TEST(JobMachine, AbortEndsTheJob) {

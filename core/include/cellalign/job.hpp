@@ -23,42 +23,7 @@
 
 namespace cellalign {
 
-enum class PlcStateValue : std::uint16_t { starting = 0, idle = 1, busy = 2, ready = 3, error = 4, fault = 5 };
-
-enum class PlcCommandCode : std::uint16_t { none = 0, new_job = 1, capture = 2, solve = 3, abort_job = 4, clear_error = 5 };
-
-// Result codes of the contract (1..14), plus our extension 15 for the state directory.
-enum class ResultCode : std::uint16_t {
-  ok = 0,
-  bad_command = 1,
-  busy = 2,
-  no_job = 3,
-  unknown_point = 4,
-  camera_unavailable = 5,
-  capture_timeout = 6,
-  target_not_found = 7,
-  multiple_targets = 8,
-  robot_moving = 9,
-  pose_stale = 10,
-  not_enough_data = 11,
-  solve_failed = 12,
-  out_of_tolerance = 13,
-  internal = 14,
-  storage_failed = 15,  // extension: the job could not be persisted (disk full, read-only)
-};
-const char* to_string(ResultCode code) noexcept;
-const char* to_string(PlcStateValue state) noexcept;
-
-enum class Verdict : std::uint16_t { none = 0, ok = 1, warn = 2, fail = 3 };
-const char* to_string(Verdict verdict) noexcept;
-
-// Link flag bits of state register 7.
-enum LinkFlag : std::uint16_t {
-  kLinkCameraOk = 1u << 0,
-  kLinkRobotOk = 1u << 1,
-  kLinkPoseFresh = 1u << 2,
-  kLinkRobotStill = 1u << 3,
-};
+// The command, state, result code and verdict values, and the link flags: plc_register_map.hpp.
 
 // One accepted capture: an observation of the session.
 struct JobCapture {

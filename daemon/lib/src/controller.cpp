@@ -47,8 +47,8 @@ std::optional<std::int64_t> age_days(const std::optional<std::int64_t>& dated, s
 }
 
 std::uint16_t age_register(const std::optional<std::int64_t>& days) noexcept {
-  if (!days) return kAgeUnknown;
-  return static_cast<std::uint16_t>(std::clamp<std::int64_t>(*days, 0, kAgeUnknown - 1));
+  if (!days) return plc::kAgeUnknown;
+  return static_cast<std::uint16_t>(std::clamp<std::int64_t>(*days, 0, plc::kAgeUnknown - 1));
 }
 
 }  // namespace
@@ -801,10 +801,10 @@ PlcStateRegisters CellController::registers(std::uint16_t heartbeat) const noexc
     std::lock_guard lock(mutex_);
     r = machine_.registers(heartbeat, flags, links_ok, config_.plc.float_word_order);
   }
-  r[kRegisterExposureDone] = exposure_done_request_id_.load(std::memory_order_relaxed);
+  r[plc::state_reg::kExposureDoneRequestId] = exposure_done_request_id_.load(std::memory_order_relaxed);
   const CalibrationAges ages = calibration_ages(config_, clock_.utc_seconds());
-  r[kRegisterCameraCalibrationAge] = age_register(ages.camera_days);
-  r[kRegisterHandEyeCalibrationAge] = age_register(ages.hand_eye_days);
+  r[plc::state_reg::kCameraCalibrationAgeDays] = age_register(ages.camera_days);
+  r[plc::state_reg::kHandEyeCalibrationAgeDays] = age_register(ages.hand_eye_days);
   return r;
 }
 

@@ -14,12 +14,9 @@
 #include <string>
 
 #include "cellalign/ports/link_state.hpp"
+#include "cellalign/ports/plc_register_map.hpp"
 
 namespace cellalign {
-
-constexpr int kPlcCommandRegisters = 5;   // holding 0..4
-constexpr int kPlcStateRegisters = 41;    // input 0..40, mirrored at holding 100..140
-constexpr int kPlcStateMirrorOffset = 100;
 
 using PlcCommandRegisters = std::array<std::uint16_t, kPlcCommandRegisters>;
 using PlcStateRegisters = std::array<std::uint16_t, kPlcStateRegisters>;

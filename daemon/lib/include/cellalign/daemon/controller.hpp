@@ -74,16 +74,12 @@ struct CommandRecord {
   std::string detail;
 };
 
-// State-block extension (docs/plc-interface.md): the request_id of the last CAPTURE whose frame
-// and pose are held, set before detection and persistence; the robot may move once it equals
-// the request_id the PLC wrote.
-constexpr std::size_t kRegisterExposureDone = 13;
-// State-block extension: the age in whole days of the camera's and the hand-eye's calibration,
-// from the cell's provenance dates; kAgeUnknown when not recorded, 0 when dated in the future,
-// at most 65534.
-constexpr std::size_t kRegisterCameraCalibrationAge = 14;
-constexpr std::size_t kRegisterHandEyeCalibrationAge = 15;
-constexpr std::uint16_t kAgeUnknown = 0xFFFF;
+// registers() adds the state block's extensions (docs/plc-interface.md) to the job machine's:
+// plc::state_reg::kExposureDoneRequestId, the request_id of the last CAPTURE whose frame and
+// pose are held, set before detection and persistence (the robot may move once it equals the
+// request_id the PLC wrote); and the age in whole days of the camera's and the hand-eye's
+// calibration, from the cell's provenance dates (plc::kAgeUnknown when not recorded, 0 when
+// dated in the future, at most 65534).
 
 class CellController {
  public:
