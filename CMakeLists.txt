@@ -29,13 +29,18 @@ find_package(nlohmann_json 3.10 REQUIRED)
 find_package(spdlog REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(Threads REQUIRED)
+# libmodbus has no CMake package: found once here, through pkg-config, for the whole tree (the PLC
+# server's protocol constants, the pose gateway driver, the built-in PLC of `cellalign cell`, the
+# test clients). GLOBAL: the imported target PkgConfig::LIBMODBUS is seen in every folder.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(LIBMODBUS REQUIRED IMPORTED_TARGET GLOBAL libmodbus>=3.1.6)
 
 add_subdirectory(core)
 add_subdirectory(drivers)
 add_subdirectory(daemon)
 
 # Installation (binaries, systemd unit, example config) and packaging (CPack .deb).
-include(cmake/install.cmake OPTIONAL)
+include(cmake/install.cmake)
 
 if(CELLALIGN_BUILD_TESTS)
   enable_testing()
@@ -44,12 +49,8 @@ if(CELLALIGN_BUILD_TESTS)
   add_subdirectory(tests)
   if(CELLALIGN_CTEST_TARGETS_ONLY)
     # bench_detection is a ctest (detection_bars) that the ASan stage leaves out (.ci/hardening).
-    foreach(target bench_solve_time bench_minimal_solvers bench_detection bench_detection_speed bench_render bench_board_detection
-                   bench_camera_link bench_rsi_latency bench_plc_server bench_pose_log bench_modbus_pose
-                   bench_plc_job bench_plc_poll soak_cell)
-      if(TARGET ${target})
-        set_target_properties(${target} PROPERTIES EXCLUDE_FROM_ALL TRUE)
-      endif()
-    endforeach()
+    set_target_properties(bench_solve_time bench_minimal_solvers bench_detection bench_detection_speed bench_render
+      bench_board_detection bench_camera_link bench_rsi_latency bench_plc_server bench_pose_log bench_modbus_pose
+      bench_plc_job bench_plc_poll soak_cell PROPERTIES EXCLUDE_FROM_ALL TRUE)
   endif()
 endif()

@@ -12,53 +12,36 @@ set(CELLALIGN_SYSUSERS_DIR lib/sysusers.d)
 set(CELLALIGN_DATA_DIR share/cellalign)
 set(CELLALIGN_DOC_DIR share/doc/cellalign)
 
-foreach(tool cellalign cellalignd cellalign-fake-camera cellalign-robot-sim)
-  if(TARGET ${tool})
-    install(TARGETS ${tool} RUNTIME DESTINATION bin COMPONENT cellalign)
-  endif()
-endforeach()
+install(TARGETS cellalign cellalignd cellalign-fake-camera cellalign-robot-sim RUNTIME DESTINATION bin
+        COMPONENT cellalign)
 
 # The unit names /usr/bin/cellalignd; an install under another prefix gets its own path
 # written in, at install time (the prefix of `cmake --install --prefix` is only known then).
 set(CELLALIGN_UNIT_SOURCE ${CMAKE_CURRENT_SOURCE_DIR}/systemd/cellalignd.service)
-if(EXISTS ${CELLALIGN_UNIT_SOURCE})
-  set(CELLALIGN_UNIT_STAGED ${CMAKE_CURRENT_BINARY_DIR}/systemd/cellalignd.service)
-  install(CODE "
-    file(READ \"${CELLALIGN_UNIT_SOURCE}\" unit_text)
-    string(REPLACE \"/usr/bin/cellalignd\" \"\${CMAKE_INSTALL_PREFIX}/bin/cellalignd\" unit_text \"\${unit_text}\")
-    file(WRITE \"${CELLALIGN_UNIT_STAGED}\" \"\${unit_text}\")
-    file(INSTALL DESTINATION \"\${CMAKE_INSTALL_PREFIX}/${CELLALIGN_UNIT_DIR}\" TYPE FILE
-         PERMISSIONS OWNER_READ OWNER_WRITE GROUP_READ WORLD_READ FILES \"${CELLALIGN_UNIT_STAGED}\")
-  " COMPONENT cellalign)
-endif()
+set(CELLALIGN_UNIT_STAGED ${CMAKE_CURRENT_BINARY_DIR}/systemd/cellalignd.service)
+install(CODE "
+  file(READ \"${CELLALIGN_UNIT_SOURCE}\" unit_text)
+  string(REPLACE \"/usr/bin/cellalignd\" \"\${CMAKE_INSTALL_PREFIX}/bin/cellalignd\" unit_text \"\${unit_text}\")
+  file(WRITE \"${CELLALIGN_UNIT_STAGED}\" \"\${unit_text}\")
+  file(INSTALL DESTINATION \"\${CMAKE_INSTALL_PREFIX}/${CELLALIGN_UNIT_DIR}\" TYPE FILE
+       PERMISSIONS OWNER_READ OWNER_WRITE GROUP_READ WORLD_READ FILES \"${CELLALIGN_UNIT_STAGED}\")
+" COMPONENT cellalign)
 
 # sysusers.d wants a .conf name; the package's postinst runs systemd-sysusers on it.
-if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/systemd/cellalign.sysusers.conf)
-  install(FILES systemd/cellalign.sysusers.conf DESTINATION ${CELLALIGN_SYSUSERS_DIR} RENAME cellalign.conf
-          COMPONENT cellalign)
-endif()
+install(FILES systemd/cellalign.sysusers.conf DESTINATION ${CELLALIGN_SYSUSERS_DIR} RENAME cellalign.conf
+        COMPONENT cellalign)
 
 # The example config and what it refers to (its cell_file, relative to it) and the schema:
 # copy them together to /etc/cellalign.
-foreach(example cellalign.example.json cell.example.json cellalign.schema.json)
-  if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/config/${example})
-    install(FILES config/${example} DESTINATION ${CELLALIGN_DATA_DIR} COMPONENT cellalign)
-  endif()
-endforeach()
+install(FILES config/cellalign.example.json config/cell.example.json config/cellalign.schema.json
+        DESTINATION ${CELLALIGN_DATA_DIR} COMPONENT cellalign)
 
 # Documentation: the project README, docs/*.md, the unit's notes as systemd.md.
 file(GLOB CELLALIGN_DOCS CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/docs/*.md)
-foreach(doc ${CMAKE_CURRENT_SOURCE_DIR}/README.md ${CELLALIGN_DOCS})
-  if(EXISTS ${doc})
-    install(FILES ${doc} DESTINATION ${CELLALIGN_DOC_DIR} COMPONENT cellalign)
-  endif()
-endforeach()
-if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/config/README.md)
-  install(FILES config/README.md DESTINATION ${CELLALIGN_DOC_DIR} RENAME config.md COMPONENT cellalign)
-endif()
-if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/systemd/README.md)
-  install(FILES systemd/README.md DESTINATION ${CELLALIGN_DOC_DIR} RENAME systemd.md COMPONENT cellalign)
-endif()
+install(FILES ${CMAKE_CURRENT_SOURCE_DIR}/README.md ${CELLALIGN_DOCS} DESTINATION ${CELLALIGN_DOC_DIR}
+        COMPONENT cellalign)
+install(FILES config/README.md DESTINATION ${CELLALIGN_DOC_DIR} RENAME config.md COMPONENT cellalign)
+install(FILES systemd/README.md DESTINATION ${CELLALIGN_DOC_DIR} RENAME systemd.md COMPONENT cellalign)
 
 # ---- CPack: one Debian package ------------------------------------------------------------
 set(CPACK_GENERATOR DEB)
@@ -83,9 +66,7 @@ set(CPACK_STRIP_FILES TRUE)
 set(CPACK_DEBIAN_PACKAGE_RECOMMENDS "systemd")
 set(CPACK_DEBIAN_PACKAGE_SUGGESTS "mbpoll")
 set(CELLALIGN_DEB_SCRIPTS ${CMAKE_CURRENT_SOURCE_DIR}/systemd/debian)
-if(EXISTS ${CELLALIGN_DEB_SCRIPTS}/postinst)
-  set(CPACK_DEBIAN_PACKAGE_CONTROL_EXTRA
-    ${CELLALIGN_DEB_SCRIPTS}/postinst ${CELLALIGN_DEB_SCRIPTS}/prerm ${CELLALIGN_DEB_SCRIPTS}/postrm)
-  set(CPACK_DEBIAN_PACKAGE_CONTROL_STRICT_PERMISSION TRUE)
-endif()
+set(CPACK_DEBIAN_PACKAGE_CONTROL_EXTRA
+  ${CELLALIGN_DEB_SCRIPTS}/postinst ${CELLALIGN_DEB_SCRIPTS}/prerm ${CELLALIGN_DEB_SCRIPTS}/postrm)
+set(CPACK_DEBIAN_PACKAGE_CONTROL_STRICT_PERMISSION TRUE)
 include(CPack)

@@ -47,7 +47,5 @@ set_tests_properties(board_detection_full_size PROPERTIES TIMEOUT 300 LABELS tim
 
 # Driver and daemon tests: one folder each, with its own CMakeLists (they link driver targets).
 foreach(suite aravis kuka_rsi kuka_modbus plc_modbus replay daemon fuzz)
-  if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${suite}/CMakeLists.txt)
-    add_subdirectory(${suite})
-  endif()
+  add_subdirectory(${suite})
 endforeach()

@@ -210,7 +210,8 @@ class CellBus {
   // The command block as the PLCs wrote it through the bus (addresses 0..4).
   void apply_write(const std::uint8_t* pdu, std::size_t n, std::uint16_t& old_request, bool& capture, std::size_t& point) {
     std::lock_guard lock(mutex_);
-    old_request = shadow_[1];
+    using namespace plc::command_reg;
+    old_request = shadow_[kRequestId];
     auto put = [&](std::size_t addr, std::uint16_t v) {
       if (addr < shadow_.size()) shadow_[addr] = v;
     };
@@ -224,8 +225,11 @@ class CellBus {
       for (std::size_t i = 0; i < qty && o + 5 + 2 * i + 1 < n; ++i)
         put(addr + i, static_cast<std::uint16_t>((pdu[o + 5 + 2 * i] << 8) | pdu[o + 6 + 2 * i]));
     }
-    capture = shadow_[1] != old_request && shadow_[1] != 0 && shadow_[0] == 2 && shadow_[2] >= 1 && shadow_[2] <= points_;
-    point = shadow_[2] >= 1 ? shadow_[2] - 1u : 0;
+    const std::uint16_t point_number = shadow_[kPointNumber];
+    capture = shadow_[kRequestId] != old_request && shadow_[kRequestId] != 0 &&
+              shadow_[kCommand] == static_cast<std::uint16_t>(PlcCommandCode::capture) && point_number >= 1 &&
+              point_number <= points_;
+    point = point_number >= 1 ? point_number - 1u : 0;
   }
 
   void serve(int client) {
@@ -272,7 +276,7 @@ class CellBus {
   std::thread acceptor_;
   std::vector<std::thread> connections_;
   std::mutex mutex_;
-  std::array<std::uint16_t, 5> shadow_{};
+  PlcCommandRegisters shadow_{};
 };
 
 // ---- the built-in PLC ---------------------------------------------------------------------
@@ -293,7 +297,7 @@ class Plc {
 
   PlcStateRegisters state() {
     PlcStateRegisters r{};
-    if (modbus_read_input_registers(ctx_, 0, kPlcStateRegisters, r.data()) != kPlcStateRegisters)
+    if (modbus_read_input_registers(ctx_, plc::state_reg::kState, kPlcStateRegisters, r.data()) != kPlcStateRegisters)
       throw std::runtime_error(std::string("PLC read failed: ") + modbus_strerror(errno));
     return r;
   }
@@ -302,20 +306,21 @@ class Plc {
   ResultCode run(PlcCommandCode command, std::uint16_t point, std::uint16_t job, std::chrono::seconds timeout) {
     const std::uint16_t id = ++request_id_;
     // The command block up to job_number with request_id 0, then the new request_id alone.
-    using namespace plc::command_reg;
-    std::uint16_t params[kJobNumber + 1] = {};
-    params[kCommand] = static_cast<std::uint16_t>(command);
-    params[kPointNumber] = point;
-    params[kJobNumber] = job;
-    constexpr int n = static_cast<int>(kJobNumber + 1);
-    if (modbus_write_registers(ctx_, kCommand, n, params) != n || modbus_write_register(ctx_, kRequestId, id) != 1)
+    namespace reg = plc::command_reg;
+    std::uint16_t params[reg::kJobNumber + 1] = {};
+    params[reg::kCommand] = static_cast<std::uint16_t>(command);
+    params[reg::kPointNumber] = point;
+    params[reg::kJobNumber] = job;
+    constexpr int n = static_cast<int>(reg::kJobNumber + 1);
+    if (modbus_write_registers(ctx_, reg::kCommand, n, params) != n ||
+        modbus_write_register(ctx_, reg::kRequestId, id) != 1)
       throw std::runtime_error(std::string("PLC write failed: ") + modbus_strerror(errno));
     const auto deadline = std::chrono::steady_clock::now() + timeout;
     while (std::chrono::steady_clock::now() < deadline) {
       const PlcStateRegisters s = state();
-      using namespace plc::state_reg;
-      if (s[kAckRequestId] == id && s[kState] != static_cast<std::uint16_t>(PlcStateValue::busy))
-        return static_cast<ResultCode>(s[kResultCode]);
+      namespace reg = plc::state_reg;
+      if (s[reg::kAckRequestId] == id && s[reg::kState] != static_cast<std::uint16_t>(PlcStateValue::busy))
+        return static_cast<ResultCode>(s[reg::kResultCode]);
       std::this_thread::sleep_for(20ms);
     }
     throw std::runtime_error("no acknowledgement of request " + std::to_string(id));

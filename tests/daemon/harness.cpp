@@ -236,7 +236,7 @@ PlcClient::~PlcClient() {
 
 StateBlock PlcClient::state() {
   StateBlock s;
-  if (modbus_read_input_registers(ctx_, 0, kPlcStateRegisters, s.r.data()) != kPlcStateRegisters)
+  if (modbus_read_input_registers(ctx_, plc::state_reg::kState, kPlcStateRegisters, s.r.data()) != kPlcStateRegisters)
     throw std::runtime_error(std::string("reading the state block failed: ") + modbus_strerror(errno));
   return s;
 }

@@ -85,7 +85,7 @@ TEST(E2eJob, LibmodbusClientRunsWholeJobAgainstCellCommand) {
   const StateBlock again = plc.run(PlcCommandCode::solve);
   EXPECT_EQ(again.code(), 0);
   EXPECT_EQ(again.sequence(), static_cast<std::uint16_t>(run.after_solve.sequence() + 1));
-  for (int a = 20; a < 32; ++a) EXPECT_EQ(again.r[static_cast<std::size_t>(a)], run.after_solve.r[static_cast<std::size_t>(a)]);
+  for (std::size_t a = plc::state_reg::kX; a < plc::state_reg::kC + 2; ++a) EXPECT_EQ(again.r[a], run.after_solve.r[a]);
 
   // The holding mirror (100 + addr) carries the same block.
   // (Read through the same connection; a fresh snapshot, so compare the stable fields.)

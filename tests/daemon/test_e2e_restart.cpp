@@ -39,12 +39,13 @@ std::size_t session_observations(const OwnCell& cell) {
 // Registers that must survive a restart: ack_request_id, result_code, job_number, images,
 // points, last_u, last_v, last_quality, and with a result the whole result block and sequence.
 void expect_republished(const StateBlock& before, const StateBlock& after, bool with_result) {
-  for (const int a : {1, 2, 4, 5, 6, 8, 9, 10, 11, 12, 39}) {
-    EXPECT_EQ(after.r[static_cast<std::size_t>(a)], before.r[static_cast<std::size_t>(a)]) << "register " << a;
+  using namespace plc::state_reg;
+  for (const std::size_t a : {kAckRequestId, kResultCode, kJobNumber, kImagesInJob, kPointsCovered, kLastU, kLastU + 1,
+                              kLastV, kLastV + 1, kLastQuality, kResultSequence}) {
+    EXPECT_EQ(after.r[a], before.r[a]) << "register " << a;
   }
   if (with_result) {
-    for (int a = 20; a <= 40; ++a)
-      EXPECT_EQ(after.r[static_cast<std::size_t>(a)], before.r[static_cast<std::size_t>(a)]) << "register " << a;
+    for (std::size_t a = kX; a <= kWorstObservation; ++a) EXPECT_EQ(after.r[a], before.r[a]) << "register " << a;
   }
   EXPECT_EQ(after.state(), before.state());
 }
@@ -66,7 +67,7 @@ void expect_good_frame(const StateBlock& s) {
   const FrameError e = frame_error(s.frame(), paper_cell());
   EXPECT_LT(e.point_max_mm, 1.0);  // see test_e2e_job.cpp for the tolerances
   EXPECT_LT(e.translation_mm, 2.0);
-  EXPECT_EQ(s.r[38], static_cast<std::uint16_t>(Verdict::ok));
+  EXPECT_EQ(s.r[plc::state_reg::kVerdict], static_cast<std::uint16_t>(Verdict::ok));
   std::printf("after restart: points max %.3f mm, translation %.3f mm\n", e.point_max_mm, e.translation_mm);
 }
 

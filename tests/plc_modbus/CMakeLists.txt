@@ -1,7 +1,5 @@
 # PLC server tests: the socket-free protocol part, and the server over loopback sockets with
 # libmodbus (and mbpoll / pymodbus when installed) as clients. Ephemeral ports only.
-find_package(PkgConfig REQUIRED)
-pkg_check_modules(MODBUS REQUIRED IMPORTED_TARGET libmodbus)
 include(GoogleTest)
 
 add_executable(test_modbus_protocol test_modbus_protocol.cpp)
@@ -10,13 +8,13 @@ target_link_libraries(test_modbus_protocol PRIVATE cellalign_plc_modbus GTest::g
 gtest_discover_tests(test_modbus_protocol DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 60)
 
 add_executable(test_modbus_plc_server test_modbus_plc_server.cpp)
-target_link_libraries(test_modbus_plc_server PRIVATE cellalign_plc_modbus PkgConfig::MODBUS
+target_link_libraries(test_modbus_plc_server PRIVATE cellalign_plc_modbus PkgConfig::LIBMODBUS
   GTest::gtest GTest::gtest_main Threads::Threads cellalign_warnings)
 gtest_discover_tests(test_modbus_plc_server DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 120)
 
 # Response-time percentiles for N clients polling the state block (not a ctest).
 add_executable(bench_plc_server bench_plc_server.cpp)
-target_link_libraries(bench_plc_server PRIVATE cellalign_plc_modbus PkgConfig::MODBUS
+target_link_libraries(bench_plc_server PRIVATE cellalign_plc_modbus PkgConfig::LIBMODBUS
   Threads::Threads cellalign_warnings)
 
 # Fuzz target for the request handler and framer. With clang a libFuzzer binary (run it with

@@ -121,6 +121,7 @@ TEST_F(PlcRegisterMapDoc, StateBlockMatches) {
   expect_block_matches(plc::kStateBlock, doc);
   ASSERT_TRUE(doc.contains(plc::state_reg::kVerdict));
   const auto verdicts = codes_in(doc.at(plc::state_reg::kVerdict).meaning);
+  EXPECT_EQ(verdicts.size(), plc::kVerdicts.size());
   for (const auto& v : plc::kVerdicts) {
     ASSERT_TRUE(verdicts.contains(static_cast<int>(v.value))) << v.name;
     EXPECT_EQ(verdicts.at(static_cast<int>(v.value)), v.name);
@@ -144,15 +145,16 @@ TEST_F(PlcRegisterMapDoc, StateValuesTableMatches) {
 
 TEST_F(PlcRegisterMapDoc, ResultCodesTableMatches) {
   const auto rows = table_under(lines_, "## 6.");
-  std::map<int, std::string> doc;
+  std::map<int, Row> doc;
   for (const Row& row : rows) {
-    if (row.size() >= 2 && is_number(row[0])) doc[std::stoi(row[0])] = row[1];
+    if (row.size() >= 3 && is_number(row[0])) doc[std::stoi(row[0])] = row;
   }
   EXPECT_EQ(doc.size(), plc::kResultCodes.size());
   for (const auto& c : plc::kResultCodes) {
     const int value = static_cast<int>(c.value);
     ASSERT_TRUE(doc.contains(value)) << c.name;
-    EXPECT_EQ(doc.at(value), c.name);
+    EXPECT_EQ(doc.at(value)[1], c.name);
+    EXPECT_EQ(doc.at(value)[2].find("our extension") != std::string::npos, c.extension) << c.name;
     EXPECT_STREQ(to_string(c.value), c.name.data());
   }
 }
@@ -172,8 +174,8 @@ TEST(PlcRegisterMap, FieldsAreOrderedInsideTheirBlockAndDisjoint) {
   check(plc::kCommandBlock, kPlcCommandRegisters);
   check(plc::kStateBlock, kPlcStateRegisters);
   EXPECT_STREQ(to_string(static_cast<ResultCode>(99)), "UNKNOWN");
-  EXPECT_FALSE(plc::is_listed(plc::kCommandCodes, 6));
-  EXPECT_TRUE(plc::is_listed(plc::kCommandCodes, 5));
+  EXPECT_STREQ(to_string(static_cast<PlcStateValue>(6)), "UNKNOWN");
+  EXPECT_STREQ(to_string(static_cast<Verdict>(4)), "unknown");
 }
 
 }  // namespace

@@ -14,57 +14,57 @@ namespace cellalign {
 
 // Block sizes: the command block at holding 0..4; the state block at input 0..40, mirrored
 // read-only at holding 100..140.
-constexpr int kPlcCommandRegisters = 5;
-constexpr int kPlcStateRegisters = 41;
-constexpr int kPlcStateMirrorOffset = 100;
+inline constexpr int kPlcCommandRegisters = 5;
+inline constexpr int kPlcStateRegisters = 41;
+inline constexpr int kPlcStateMirrorOffset = 100;
 
 namespace plc {
 
 // Command block (holding registers, written by the PLC): addresses.
 namespace command_reg {
-constexpr std::size_t kCommand = 0;
-constexpr std::size_t kRequestId = 1;
-constexpr std::size_t kPointNumber = 2;
-constexpr std::size_t kJobNumber = 3;
-constexpr std::size_t kPlcHeartbeat = 4;
+inline constexpr std::size_t kCommand = 0;
+inline constexpr std::size_t kRequestId = 1;
+inline constexpr std::size_t kPointNumber = 2;
+inline constexpr std::size_t kJobNumber = 3;
+inline constexpr std::size_t kPlcHeartbeat = 4;
 }  // namespace command_reg
 
 // State block (input registers): addresses. An f32 takes its address and the next one.
 namespace state_reg {
-constexpr std::size_t kState = 0;
-constexpr std::size_t kAckRequestId = 1;
-constexpr std::size_t kResultCode = 2;
-constexpr std::size_t kHeartbeat = 3;
-constexpr std::size_t kJobNumber = 4;
-constexpr std::size_t kImagesInJob = 5;
-constexpr std::size_t kPointsCovered = 6;
-constexpr std::size_t kLinkFlags = 7;
-constexpr std::size_t kLastU = 8;
-constexpr std::size_t kLastV = 10;
-constexpr std::size_t kLastQuality = 12;
+inline constexpr std::size_t kState = 0;
+inline constexpr std::size_t kAckRequestId = 1;
+inline constexpr std::size_t kResultCode = 2;
+inline constexpr std::size_t kHeartbeat = 3;
+inline constexpr std::size_t kJobNumber = 4;
+inline constexpr std::size_t kImagesInJob = 5;
+inline constexpr std::size_t kPointsCovered = 6;
+inline constexpr std::size_t kLinkFlags = 7;
+inline constexpr std::size_t kLastU = 8;
+inline constexpr std::size_t kLastV = 10;
+inline constexpr std::size_t kLastQuality = 12;
 // Extensions (docs/plc-interface.md): the request_id of the last CAPTURE whose frame and pose
 // are held; the calibrations' ages in whole days.
-constexpr std::size_t kExposureDoneRequestId = 13;
-constexpr std::size_t kCameraCalibrationAgeDays = 14;
-constexpr std::size_t kHandEyeCalibrationAgeDays = 15;
+inline constexpr std::size_t kExposureDoneRequestId = 13;
+inline constexpr std::size_t kCameraCalibrationAgeDays = 14;
+inline constexpr std::size_t kHandEyeCalibrationAgeDays = 15;
 // 16..19 reserved, read as 0.
-constexpr std::size_t kX = 20;
-constexpr std::size_t kY = 22;
-constexpr std::size_t kZ = 24;
-constexpr std::size_t kA = 26;
-constexpr std::size_t kB = 28;
-constexpr std::size_t kC = 30;
-constexpr std::size_t kRmsPx = 32;
-constexpr std::size_t kPredictedErrorMm = 34;
-constexpr std::size_t kUsedObservations = 36;
-constexpr std::size_t kRejectedObservations = 37;
-constexpr std::size_t kVerdict = 38;
-constexpr std::size_t kResultSequence = 39;
-constexpr std::size_t kWorstObservation = 40;
+inline constexpr std::size_t kX = 20;
+inline constexpr std::size_t kY = 22;
+inline constexpr std::size_t kZ = 24;
+inline constexpr std::size_t kA = 26;
+inline constexpr std::size_t kB = 28;
+inline constexpr std::size_t kC = 30;
+inline constexpr std::size_t kRmsPx = 32;
+inline constexpr std::size_t kPredictedErrorMm = 34;
+inline constexpr std::size_t kUsedObservations = 36;
+inline constexpr std::size_t kRejectedObservations = 37;
+inline constexpr std::size_t kVerdict = 38;
+inline constexpr std::size_t kResultSequence = 39;
+inline constexpr std::size_t kWorstObservation = 40;
 }  // namespace state_reg
 
 // The value of an age register when the cell file records no date.
-constexpr std::uint16_t kAgeUnknown = 0xFFFF;
+inline constexpr std::uint16_t kAgeUnknown = 0xFFFF;
 
 }  // namespace plc
 
@@ -116,7 +116,7 @@ struct RegisterField {
   bool extension;         // ours: documented in docs/plc-interface.md, not in the contract
 };
 
-constexpr std::array<RegisterField, kPlcCommandRegisters> kCommandBlock{{
+inline constexpr std::array<RegisterField, kPlcCommandRegisters> kCommandBlock{{
     {command_reg::kCommand, "command", RegisterType::u16, false},
     {command_reg::kRequestId, "request_id", RegisterType::u16, false},
     {command_reg::kPointNumber, "point_number", RegisterType::u16, false},
@@ -124,7 +124,7 @@ constexpr std::array<RegisterField, kPlcCommandRegisters> kCommandBlock{{
     {command_reg::kPlcHeartbeat, "plc_heartbeat", RegisterType::u16, false},
 }};
 
-constexpr std::array<RegisterField, 27> kStateBlock{{
+inline constexpr std::array<RegisterField, 27> kStateBlock{{
     {state_reg::kState, "state", RegisterType::u16, false},
     {state_reg::kAckRequestId, "ack_request_id", RegisterType::u16, false},
     {state_reg::kResultCode, "result_code", RegisterType::u16, false},
@@ -157,10 +157,11 @@ constexpr std::array<RegisterField, 27> kStateBlock{{
 template <typename E>
 struct CodeName {
   E value;
-  std::string_view name;  // as the contract writes it; every entry a literal (null-terminated)
+  std::string_view name;   // as the contract writes it; every entry a literal (null-terminated)
+  bool extension = false;  // ours: documented in docs/plc-interface.md, not in the contract
 };
 
-constexpr std::array<CodeName<PlcCommandCode>, 6> kCommandCodes{{
+inline constexpr std::array<CodeName<PlcCommandCode>, 6> kCommandCodes{{
     {PlcCommandCode::none, "none"},
     {PlcCommandCode::new_job, "NEW_JOB"},
     {PlcCommandCode::capture, "CAPTURE"},
@@ -169,7 +170,7 @@ constexpr std::array<CodeName<PlcCommandCode>, 6> kCommandCodes{{
     {PlcCommandCode::clear_error, "CLEAR_ERROR"},
 }};
 
-constexpr std::array<CodeName<PlcStateValue>, 6> kStateValues{{
+inline constexpr std::array<CodeName<PlcStateValue>, 6> kStateValues{{
     {PlcStateValue::starting, "STARTING"},
     {PlcStateValue::idle, "IDLE"},
     {PlcStateValue::busy, "BUSY"},
@@ -178,7 +179,7 @@ constexpr std::array<CodeName<PlcStateValue>, 6> kStateValues{{
     {PlcStateValue::fault, "FAULT"},
 }};
 
-constexpr std::array<CodeName<ResultCode>, 16> kResultCodes{{
+inline constexpr std::array<CodeName<ResultCode>, 16> kResultCodes{{
     {ResultCode::ok, "OK"},
     {ResultCode::bad_command, "BAD_COMMAND"},
     {ResultCode::busy, "BUSY"},
@@ -194,10 +195,10 @@ constexpr std::array<CodeName<ResultCode>, 16> kResultCodes{{
     {ResultCode::solve_failed, "SOLVE_FAILED"},
     {ResultCode::out_of_tolerance, "OUT_OF_TOLERANCE"},
     {ResultCode::internal, "INTERNAL"},
-    {ResultCode::storage_failed, "STORAGE_FAILED"},
+    {ResultCode::storage_failed, "STORAGE_FAILED", true},
 }};
 
-constexpr std::array<CodeName<Verdict>, 4> kVerdicts{{
+inline constexpr std::array<CodeName<Verdict>, 4> kVerdicts{{
     {Verdict::none, "none"},
     {Verdict::ok, "OK"},
     {Verdict::warn, "WARN"},
@@ -212,16 +213,6 @@ constexpr const char* name_of(const std::array<CodeName<E>, N>& table, E value, 
     if (entry.value == value) return entry.name.data();
   }
   return unknown;
-}
-
-// The code with the value `raw`, or false when the table has none (a command outside the table
-// is BAD_COMMAND).
-template <typename E, std::size_t N>
-constexpr bool is_listed(const std::array<CodeName<E>, N>& table, std::uint16_t raw) noexcept {
-  for (const auto& entry : table) {
-    if (static_cast<std::uint16_t>(entry.value) == raw) return true;
-  }
-  return false;
 }
 
 }  // namespace plc
