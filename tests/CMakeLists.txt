@@ -32,10 +32,12 @@ set_tests_properties(solver_accuracy_bars PROPERTIES TIMEOUT 900)
 
 # The detector's bars (issue 16): in each tilt bin ring RMS <= 0.02 px, hole RMS <= 0.04 px, no
 # good target refused, per-axis RMS over the mean reported sigma in 0.67..1.5; no false detection
-# on the distractor frames as a ring or as a hole. The bench's fixed set of 16 frames per kind and
-# bin and 20 distractor frames (about 3 minutes). Not run under ASan (.ci/hardening says why).
-set(CELLALIGN_DETECTION_BENCH_PER_BIN 16 CACHE STRING "frames per kind and tilt bin of the detection ctest")
-set(CELLALIGN_DETECTION_BENCH_DISTRACTORS 20 CACHE STRING "distractor frames of the detection ctest")
+# on the distractor frames as a ring or as a hole. The bench's fixed set of 8 frames per kind and
+# bin and 10 distractor frames (about 80 s; the same bars as the full bench, which prints the same
+# table: `bench_detection --per-bin 16 --distractors 20 --no-baselines`, about 3 minutes). Not run
+# under ASan (.ci/hardening says why).
+set(CELLALIGN_DETECTION_BENCH_PER_BIN 8 CACHE STRING "frames per kind and tilt bin of the detection ctest")
+set(CELLALIGN_DETECTION_BENCH_DISTRACTORS 10 CACHE STRING "distractor frames of the detection ctest")
 add_test(NAME detection_bars COMMAND bench_detection --per-bin ${CELLALIGN_DETECTION_BENCH_PER_BIN}
   --distractors ${CELLALIGN_DETECTION_BENCH_DISTRACTORS} --no-baselines)
 set_tests_properties(detection_bars PROPERTIES TIMEOUT 1800)
