@@ -15,6 +15,16 @@ option(CELLALIGN_BUILD_TESTS "Build tests and benchmarks" ON)
 # tests (label timing, not run under instrumentation), are left out of `all` (docs/ci.md).
 option(CELLALIGN_CTEST_TARGETS_ONLY "Leave benches that are no ctest and the timing tests out of the default build" OFF)
 
+# The linker, as -fuse-ld=<name> (empty: the compiler's default). CI's scripts (.ci/build,
+# .ci/sanitize, .ci/fuzz) link with mold (.ci/setup installs it): the test executables link in a
+# third of ld.bfd's time (test_controller: 4.6 s with bfd, 1.4 s with mold; docs/ci.md).
+set(CELLALIGN_LINKER "" CACHE STRING "linker passed as -fuse-ld= (empty: the compiler's default)")
+if(CELLALIGN_LINKER)
+  find_program(CELLALIGN_LINKER_PATH NAMES ld.${CELLALIGN_LINKER} REQUIRED)
+  add_link_options(-fuse-ld=${CELLALIGN_LINKER})
+  message(STATUS "cellalign: linking with ${CELLALIGN_LINKER_PATH}")
+endif()
+
 # Warnings for our own code only; third-party headers come in as SYSTEM through imported targets.
 add_library(cellalign_warnings INTERFACE)
 target_compile_options(cellalign_warnings INTERFACE

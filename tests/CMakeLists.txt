@@ -51,3 +51,32 @@ set_tests_properties(board_detection_full_size PROPERTIES TIMEOUT 300 LABELS tim
 foreach(suite aravis kuka_rsi kuka_modbus plc_modbus replay daemon fuzz)
   add_subdirectory(${suite})
 endforeach()
+
+# Extra compile options of the test targets (a list; empty by default). CI's ASan tree sets -O0
+# (.ci/sanitize): a test source then compiles in half the time (test_session.cpp under ASan+UBSan:
+# 51 s at -O1, 27 s at -O0), while what it tests (core, drivers, daemon, the simulator) keeps the
+# tree's level, and a test whose own code is light takes as long as before
+# (Detection.RingAccuracyOverTiltBlurNoise: 108 s at -O1, 110 s at -O0). Targets whose own code
+# does the heavy numerical work keep the tree's level: the benches, and the tests below
+# (SolverGuidance.FirstOrderTruthMatchesMonteCarlo: 91 s at -O1, 173 s at -O0). docs/ci.md.
+set(CELLALIGN_TEST_COMPILE_OPTIONS "" CACHE STRING "extra compile options of the test targets (not the numerical ones)")
+set(CELLALIGN_NUMERICAL_TESTS test_solver test_solver_guidance test_minimal_solvers test_geometry
+  test_calibration test_calibration_plate test_hole_correction test_controller_holes)
+function(cellalign_test_compile_options directory)
+  get_property(targets DIRECTORY ${directory} PROPERTY BUILDSYSTEM_TARGETS)
+  foreach(target ${targets})
+    get_target_property(type ${target} TYPE)
+    if(type STREQUAL "EXECUTABLE" OR type STREQUAL "STATIC_LIBRARY")
+      if(NOT target IN_LIST CELLALIGN_NUMERICAL_TESTS AND NOT target MATCHES "^bench_")
+        target_compile_options(${target} PRIVATE ${CELLALIGN_TEST_COMPILE_OPTIONS})
+      endif()
+    endif()
+  endforeach()
+  get_property(subdirectories DIRECTORY ${directory} PROPERTY SUBDIRECTORIES)
+  foreach(subdirectory ${subdirectories})
+    cellalign_test_compile_options(${subdirectory})
+  endforeach()
+endfunction()
+if(CELLALIGN_TEST_COMPILE_OPTIONS)
+  cellalign_test_compile_options(${CMAKE_CURRENT_SOURCE_DIR})
+endif()
