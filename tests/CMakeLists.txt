@@ -52,9 +52,10 @@ foreach(suite aravis kuka_rsi kuka_modbus plc_modbus replay daemon fuzz)
   add_subdirectory(${suite})
 endforeach()
 
-# Extra compile options of the test targets (a list; empty by default). CI's ASan tree sets -O0
-# (.ci/sanitize): a test source then compiles in half the time (test_session.cpp under ASan+UBSan:
-# 51 s at -O1, 27 s at -O0), while what it tests (core, drivers, daemon, the simulator) keeps the
+# Extra compile options of the test targets (a list; empty by default). CI's trees set -O0
+# (.ci/build, .ci/sanitize's ASan tree): a test source then compiles in half the time
+# (test_session.cpp under ASan+UBSan: 51 s at -O1, 27 s at -O0; in the normal tree 44 s at -O2 -g,
+# 24 s at -O0 -g), while what it tests (core, drivers, daemon, the simulator) keeps the
 # tree's level, and a test whose own code is light takes as long as before
 # (Detection.RingAccuracyOverTiltBlurNoise: 108 s at -O1, 110 s at -O0). Targets whose own code
 # does the heavy numerical work keep the tree's level: the benches, and the tests below
@@ -62,12 +63,17 @@ endforeach()
 set(CELLALIGN_TEST_COMPILE_OPTIONS "" CACHE STRING "extra compile options of the test targets (not the numerical ones)")
 set(CELLALIGN_NUMERICAL_TESTS test_solver test_solver_guidance test_minimal_solvers test_geometry
   test_calibration test_calibration_plate test_hole_correction test_controller_holes)
+# And the timing tests' own code keeps the tree's level too: the client side of the latency bars
+# (the e2e harness, which also compiles two of the daemon's sources, and the soak; the benches
+# match ^bench_ below).
+set(CELLALIGN_TIMING_CLIENTS cellalign_e2e_harness soak_cell)
 function(cellalign_test_compile_options directory)
   get_property(targets DIRECTORY ${directory} PROPERTY BUILDSYSTEM_TARGETS)
   foreach(target ${targets})
     get_target_property(type ${target} TYPE)
     if(type STREQUAL "EXECUTABLE" OR type STREQUAL "STATIC_LIBRARY")
-      if(NOT target IN_LIST CELLALIGN_NUMERICAL_TESTS AND NOT target MATCHES "^bench_")
+      if(NOT target IN_LIST CELLALIGN_NUMERICAL_TESTS AND NOT target IN_LIST CELLALIGN_TIMING_CLIENTS
+          AND NOT target MATCHES "^bench_")
         target_compile_options(${target} PRIVATE ${CELLALIGN_TEST_COMPILE_OPTIONS})
       endif()
     endif()
