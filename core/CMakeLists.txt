@@ -15,10 +15,3 @@ add_library(cellalign_sim STATIC ${CELLALIGN_SIM_SOURCES})
 add_library(cellalign::sim ALIAS cellalign_sim)
 target_include_directories(cellalign_sim PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(cellalign_sim PUBLIC cellalign_core PRIVATE opencv_core opencv_imgproc cellalign_warnings)
-# Extra compile options of the simulator (empty by default). CI's ASan tree (-O1) sets -O2 here
-# (.ci/sanitize): the tests that render spend most of their time in the renderer
-# (Detection.HoleAccuracyWithPlaneNormal: 86 % in PlaneIntersector::hit, render_frame and
-# Surface::grey under perf), and at -O1 Eigen's small helpers are not inlined. Still instrumented;
-# docs/ci.md has the measurements.
-set(CELLALIGN_SIM_COMPILE_OPTIONS "" CACHE STRING "extra compile options of the simulator target")
-target_compile_options(cellalign_sim PRIVATE ${CELLALIGN_SIM_COMPILE_OPTIONS})
