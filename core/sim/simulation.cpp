@@ -49,10 +49,28 @@ CellGeometry paper_cell_geometry() {
 
 namespace {
 
+// Random vectors drawn last component first. Function arguments are evaluated in an unspecified
+// order (gcc: right to left, clang: left to right), so the former `Vector3d(n(rng), n(rng),
+// n(rng))` simulated another cell for the same seed under each compiler. This is the order gcc,
+// the project's compiler, always gave: every seed keeps the cell its bars were measured on.
+template <class Distribution>
+Eigen::Vector2d draw2(Distribution& d, std::mt19937_64& rng) {
+  const double y = d(rng);
+  const double x = d(rng);
+  return {x, y};
+}
+
+template <class Distribution>
+Eigen::Vector3d draw3(Distribution& d, std::mt19937_64& rng) {
+  const double z = d(rng);
+  const double y = d(rng);
+  const double x = d(rng);
+  return {x, y, z};
+}
+
 Eigen::Vector3d random_unit(std::mt19937_64& rng) {
   std::normal_distribution<double> n(0.0, 1.0);
-  Eigen::Vector3d v(n(rng), n(rng), n(rng));
-  return v.normalized();
+  return draw3(n, rng).normalized();
 }
 
 }  // namespace
@@ -105,16 +123,15 @@ SimulatedCell simulate_cell(const CellGeometry& g, const SimulationOptions& o) {
         throw std::invalid_argument("simulate_cell: point " + g.points[i].id + " falls outside the image at its nominal pose");
 
       // The robot reports a pose off by its absolute accuracy; the detector adds pixel noise.
-      const Eigen::Vector3d w = deg_to_rad(o.robot_orientation_sigma_deg) *
-                                Eigen::Vector3d(gauss(rng), gauss(rng), gauss(rng));
-      const Eigen::Vector3d d = o.robot_position_sigma_mm * Eigen::Vector3d(gauss(rng), gauss(rng), gauss(rng));
+      const Eigen::Vector3d w = deg_to_rad(o.robot_orientation_sigma_deg) * draw3(gauss, rng);
+      const Eigen::Vector3d d = o.robot_position_sigma_mm * draw3(gauss, rng);
       const Transform reported = make_transform(true_base_from_flange.linear() * so3_exp(w),
                                                 true_base_from_flange.translation() + d);
       Observation obs;
       obs.point = i;
       obs.flange_pose = kuka_from_transform(reported);
       obs.base_from_flange = transform_from_kuka(*obs.flange_pose);
-      obs.pixel = *pixel + o.pixel_sigma_px * Eigen::Vector2d(gauss(rng), gauss(rng));
+      obs.pixel = *pixel + o.pixel_sigma_px * draw2(gauss, rng);
       obs.id = g.points[i].id + "-" + std::to_string(j + 1);
       s.observations.push_back(obs);
       cell.true_base_from_flange.push_back(true_base_from_flange);

@@ -37,6 +37,8 @@
 #include <utility>
 #include <vector>
 
+#include "../unit/ordered_draws.hpp"
+
 using namespace cellalign;
 
 namespace {
@@ -283,8 +285,13 @@ FalseDetections false_detections(bool ring, int frames, bool baselines, std::mt1
     const int lines = 1 + static_cast<int>(2 * U(rng));
     for (int k = 0; k < lines; ++k) {
       const std::string text = kMarkings[static_cast<std::size_t>(6 * U(rng)) % 6];
-      add_text(scene, text, Eigen::Vector2d(-30 + 40 * U(rng), -22 + 44 * U(rng)), 2 + 6 * U(rng), 2 * 3.14159265358979 * U(rng),
-               0.15 + 0.45 * U(rng), U(rng) < 0.7 ? 40 : 220);
+      // Drawn last argument first: ordered_draws.hpp says why.
+      const int grey = U(rng) < 0.7 ? 40 : 220;
+      const double contrast = 0.15 + 0.45 * U(rng);
+      const double angle = 2 * 3.14159265358979 * U(rng);
+      const double height_mm = 2 + 6 * U(rng);
+      const Eigen::Vector2d at = cellalign::test::draw2(U, rng);
+      add_text(scene, text, Eigen::Vector2d(-30 + 40 * at.x(), -22 + 44 * at.y()), height_mm, angle, contrast, grey);
     }
     const RenderedFrame f = render_frame(scene);
     DetectionOptions o;
@@ -367,7 +374,8 @@ int main(int argc, char** argv) {
       Acc ours, raw, cont, base;
       for (int i = 0; i < per_bin; ++i) {
         const double tilt = 10.0 * bin + 10.0 * U(rng);
-        const Eigen::Vector2d c(250 + U(rng) * 1950, 250 + U(rng) * 1550);
+        const Eigen::Vector2d drawn_c = cellalign::test::draw2(U, rng);
+        const Eigen::Vector2d c(250 + drawn_c.x() * 1950, 250 + drawn_c.y() * 1550);
         const auto seed = static_cast<std::uint64_t>(1000 * kind + 100 * bin + i + 1);
         RenderScene scene = kind == 0 ? paper_ring_scene(220, tilt, 360 * U(rng), c, seed)
                                       : paper_hole_scene(220, tilt, 360 * U(rng), c, seed);
@@ -436,7 +444,8 @@ int main(int argc, char** argv) {
     for (int i = 0; i < good_frames; ++i) {
       const double distance = 215 + 10 * U(rng);
       const double tilt = 30 * U(rng);
-      const Eigen::Vector2d c(250 + U(rng) * 1950, 250 + U(rng) * 1550);
+      const Eigen::Vector2d drawn_c = cellalign::test::draw2(U, rng);
+      const Eigen::Vector2d c(250 + drawn_c.x() * 1950, 250 + drawn_c.y() * 1550);
       const auto seed = static_cast<std::uint64_t>(20000 + 10000 * kind + i);
       RenderScene scene = kind == 0 ? paper_ring_scene(distance, tilt, 360 * U(rng), c, seed)
                                     : paper_hole_scene(distance, tilt, 360 * U(rng), c, seed);
@@ -471,10 +480,13 @@ int main(int argc, char** argv) {
     int drawn = 0;
     for (int i = 0; drawn < pair_frames && i < 20 * pair_frames; ++i) {
       const double tilt = 30 * U(rng);
-      const Eigen::Vector2d c(500 + U(rng) * 1450, 450 + U(rng) * 1150);
+      const Eigen::Vector2d drawn_c = cellalign::test::draw2(U, rng);
+      const Eigen::Vector2d c(500 + drawn_c.x() * 1450, 450 + drawn_c.y() * 1150);
       const auto seed = static_cast<std::uint64_t>(40000 + 10000 * kind + i);
-      RenderScene scene = kind == 0 ? paper_ring_scene(215 + 10 * U(rng), tilt, 360 * U(rng), c, seed)
-                                    : paper_hole_scene(215 + 10 * U(rng), tilt, 360 * U(rng), c, seed);
+      const double rotation_deg = 360 * U(rng);  // drawn first: ordered_draws.hpp says why
+      const double distance_mm = 215 + 10 * U(rng);
+      RenderScene scene = kind == 0 ? paper_ring_scene(distance_mm, tilt, rotation_deg, c, seed)
+                                    : paper_hole_scene(distance_mm, tilt, rotation_deg, c, seed);
       scene.blur_sigma_px = 0.5 + 1.5 * U(rng);
       scene.noise_grey = 5 * U(rng);
       const double dist = 8 + 22 * U(rng), dir = 2 * 3.14159265358979 * U(rng);

@@ -22,10 +22,16 @@ std::atomic<long> g_allocations{0};
 }
 
 // Under ASan or TSan the sanitizer's runtime owns malloc: interposing it as well crashes the
-// process before main. There the test skips; the normal build measures the count.
+// process before main. There the test skips; the normal build measures the count. gcc says so
+// with __SANITIZE_ADDRESS__ / __SANITIZE_THREAD__, clang (CI's ASan tree) with __has_feature.
 #if defined(__SANITIZE_ADDRESS__) || defined(__SANITIZE_THREAD__)
 #define CELLALIGN_MALLOC_OWNED_BY_SANITIZER 1
-#else
+#elif defined(__has_feature)
+#if __has_feature(address_sanitizer) || __has_feature(thread_sanitizer)
+#define CELLALIGN_MALLOC_OWNED_BY_SANITIZER 1
+#endif
+#endif
+#ifndef CELLALIGN_MALLOC_OWNED_BY_SANITIZER
 extern "C" {
 void* __libc_malloc(std::size_t);
 void* __libc_calloc(std::size_t, std::size_t);

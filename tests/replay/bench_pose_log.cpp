@@ -22,8 +22,11 @@ std::vector<PoseSample> samples(std::size_t n) {
   for (std::size_t i = 0; i < n; ++i) {
     v[i].host_time_ns = static_cast<HostTimeNs>(1'000'000'000 + 4'000'000 * i);
     v[i].sequence = i;
-    v[i].position = Eigen::Vector3d(pos(rng), pos(rng), pos(rng));
-    v[i].orientation = Eigen::Quaterniond(rotation_from_kuka_abc(ang(rng), tilt(rng), ang(rng)));
+    v[i].position = cellalign::test::draw3(pos, rng);
+    const double c_deg = ang(rng);  // c first: ordered_draws.hpp says why
+    const double b_deg = tilt(rng);
+    const double a_deg = ang(rng);
+    v[i].orientation = Eigen::Quaterniond(rotation_from_kuka_abc(a_deg, b_deg, c_deg));
   }
   return v;
 }

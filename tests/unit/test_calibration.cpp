@@ -275,7 +275,7 @@ std::vector<IntrinsicsView> synthetic_views(const CameraModel& cam, const BoardM
     const Transform pose = board_pose(board, {s.x, s.y, s.z}, s.tx, s.ty, s.spin);
     IntrinsicsView v;
     v.name = "synthetic" + std::to_string(i);
-    for (const auto& p : pts) v.points_px.push_back(*project(cam, pose * p) + Eigen::Vector2d(n(rng), n(rng)));
+    for (const auto& p : pts) v.points_px.push_back(*project(cam, pose * p) + cellalign::test::draw2(n, rng));
     views.push_back(v);
   }
   return views;
@@ -347,7 +347,7 @@ TEST(CalibrationIntrinsics, RefusesTooFewViewsDegenerateViewsAndBlankImages) {
   for (int i = 0; i < 5; ++i) {
     const Transform pose = board_pose(board, {-40.0 + 20 * i, 10.0 * (i % 2), 420}, 0, 0, 0);
     IntrinsicsView v{"flat" + std::to_string(i), {}};
-    for (const auto& p : pts) v.points_px.push_back(*project(truth, pose * p) + Eigen::Vector2d(n(rng), n(rng)));
+    for (const auto& p : pts) v.points_px.push_back(*project(truth, pose * p) + cellalign::test::draw2(n, rng));
     flat.push_back(v);
   }
   EXPECT_EQ(calibrate_camera_intrinsics(flat, o).status, CalibrationStatus::failed);
@@ -410,7 +410,7 @@ TEST(CalibrationHandEyePlate, Table3LeaveOneOutAtPointOnePixelNoise) {
   int loo_count = 0;
   for (int t = 0; t < trials; ++t) {
     std::vector<std::optional<Eigen::Vector2d>> px;
-    for (const auto& h : plate.holes) px.push_back(*project(cam, truth * h.flange_mm) + Eigen::Vector2d(n(rng), n(rng)));
+    for (const auto& h : plate.holes) px.push_back(*project(cam, truth * h.flange_mm) + cellalign::test::draw2(n, rng));
     const std::vector<std::vector<std::optional<Eigen::Vector2d>>> images = {px};
     const HandEyeReport r = calibrate_hand_eye_from_plate_matched(images, o);
     ASSERT_TRUE(r.ok()) << r.reason;
@@ -455,7 +455,7 @@ TEST(CalibrationHandEyePlate, Table3LeaveOneOutAtPointOnePixelNoise) {
     int count = 0;
     for (int t = 0; t < trials; ++t) {
       std::vector<std::optional<Eigen::Vector2d>> px;
-      for (const auto& h : plate.holes) px.push_back(*project(cam, truth * h.flange_mm) + Eigen::Vector2d(n_axis(rng), n_axis(rng)));
+      for (const auto& h : plate.holes) px.push_back(*project(cam, truth * h.flange_mm) + cellalign::test::draw2(n_axis, rng));
       const std::vector<std::vector<std::optional<Eigen::Vector2d>>> images = {px};
       const HandEyeReport r = calibrate_hand_eye_from_plate_matched(images, o);
       ASSERT_TRUE(r.ok()) << r.reason;
@@ -479,7 +479,7 @@ TEST(CalibrationHandEyePlate, MatchesShuffledDetectionsByGeometry) {
   std::mt19937_64 rng(11);
   std::normal_distribution<double> n(0.0, 0.07);
   std::vector<Eigen::Vector2d> det;
-  for (const auto& h : plate.holes) det.push_back(*project(cam, truth * h.flange_mm) + Eigen::Vector2d(n(rng), n(rng)));
+  for (const auto& h : plate.holes) det.push_back(*project(cam, truth * h.flange_mm) + cellalign::test::draw2(n, rng));
   std::vector<std::size_t> perm(det.size());
   std::iota(perm.begin(), perm.end(), 0);
   std::shuffle(perm.begin(), perm.end(), rng);
@@ -523,7 +523,11 @@ TEST(CalibrationHandEyePlate, MatchesAmongManyStrayTargets) {
     std::mt19937_64 rng(5);
     std::uniform_real_distribution<double> u(100.0, 2300.0), v(100.0, 1950.0);
     std::vector<Eigen::Vector2d> det;
-    for (int k = 0; k < 21; ++k) det.emplace_back(u(rng), v(rng));  // rivets, dirt: 21 strays
+    for (int k = 0; k < 21; ++k) {  // rivets, dirt: 21 strays (v drawn first: ordered_draws.hpp says why)
+      const double y = v(rng);
+      const double x = u(rng);
+      det.emplace_back(x, y);
+    }
     for (const auto& h : plate.holes) det.push_back(*project(cam, truth * h.flange_mm));
     std::shuffle(det.begin(), det.end(), rng);
     HandEyePlateOptions o;
@@ -630,9 +634,16 @@ AxXbCell ax_xb_cell(int stations, bool single_axis) {
   std::uniform_real_distribution<double> a(-20.0, 20.0);
   for (int i = 0; i < stations; ++i) {
     // camera_from_board wanted: board centre 420 mm ahead, tilted.
-    const Eigen::Vector3d w = single_axis ? Eigen::Vector3d(0, 0, deg_to_rad(a(rng))) : Eigen::Vector3d(deg_to_rad(a(rng)), deg_to_rad(a(rng)), deg_to_rad(a(rng)));
+    Eigen::Vector3d w(0, 0, 0);
+    if (single_axis) {
+      w.z() = deg_to_rad(a(rng));
+    } else {
+      const Eigen::Vector3d drawn = cellalign::test::draw3(a, rng);
+      w = Eigen::Vector3d(deg_to_rad(drawn.x()), deg_to_rad(drawn.y()), deg_to_rad(drawn.z()));
+    }
     const Eigen::Matrix3d r = so3_exp(w);
-    const Transform camera_from_board = make_transform(r, Eigen::Vector3d(0.1 * a(rng), 0.1 * a(rng), 420.0) - r * mid);
+    const Eigen::Vector2d shift = cellalign::test::draw2(a, rng);
+    const Transform camera_from_board = make_transform(r, Eigen::Vector3d(0.1 * shift.x(), 0.1 * shift.y(), 420.0) - r * mid);
     c.base_from_flange.push_back(c.base_from_board * camera_from_board.inverse() * c.camera_from_flange);
   }
   return c;
@@ -650,7 +661,7 @@ std::vector<HandEyeStation> ax_xb_stations(const AxXbCell& c, double sigma, std:
     for (const auto& p : pts) {
       const auto px = project(c.camera, c.camera_from_flange * c.base_from_flange[i].inverse() * c.base_from_board * p);
       EXPECT_TRUE(px.has_value());
-      s.points_px.push_back(*px + Eigen::Vector2d(n(rng), n(rng)));
+      s.points_px.push_back(*px + cellalign::test::draw2(n, rng));
     }
     st.push_back(s);
   }

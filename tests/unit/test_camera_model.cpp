@@ -95,7 +95,9 @@ TEST_P(BothCameras, ProjectAgreesWithOpenCv) {
   std::vector<Eigen::Vector3d> eigen_points;
   for (int i = 0; i < 5000; ++i) {
     // Random rays that land inside the image, at random depths.
-    const UndistortReport r = undistort_pixel(c, Eigen::Vector2d(u_dist(rng), v_dist(rng)));
+    const double v_px = v_dist(rng);  // v first: ordered_draws.hpp says why
+    const double u_px = u_dist(rng);
+    const UndistortReport r = undistort_pixel(c, Eigen::Vector2d(u_px, v_px));
     ASSERT_TRUE(r.converged);
     const double z = depth_dist(rng);
     const Eigen::Vector3d p(r.normalized.x() * z, r.normalized.y() * z, z);
@@ -156,7 +158,8 @@ TEST_P(BothCameras, JacobianMatchesCentralDifferences) {
   const double half_y = 0.5 * c.height / c.fy;
   const double h = 1e-6;
   for (int i = 0; i < 500; ++i) {
-    const Eigen::Vector2d x(half_x * dist(rng), half_y * dist(rng));
+    const Eigen::Vector2d drawn = cellalign::test::draw2(dist, rng);
+    const Eigen::Vector2d x(half_x * drawn.x(), half_y * drawn.y());
     const Eigen::Matrix2d analytic = pixel_from_normalized_jacobian(c, x);
     Eigen::Matrix2d numeric;
     for (int k = 0; k < 2; ++k) {

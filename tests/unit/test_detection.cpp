@@ -181,7 +181,8 @@ TEST(Detection, RingAccuracyOverTiltBlurNoise) {
   int i = 0;
   for (double tilt : {0.0, 10.0, 20.0, 30.0}) {
     for (int rep = 0; rep < 6; ++rep, ++i) {
-      const Eigen::Vector2d c(250 + U(rng) * 1950, 250 + U(rng) * 1550);
+      const Eigen::Vector2d drawn = cellalign::test::draw2(U, rng);
+      const Eigen::Vector2d c(250 + drawn.x() * 1950, 250 + drawn.y() * 1550);
       RenderScene scene = paper_ring_scene(220.0, tilt, 360 * U(rng), c, static_cast<std::uint64_t>(i + 1));
       scene.blur_sigma_px = 0.5 + 1.5 * U(rng);
       scene.noise_grey = 5.0 * U(rng);
@@ -217,7 +218,8 @@ TEST(Detection, HoleAccuracyWithPlaneNormal) {
   int i = 0;
   for (double tilt : {0.0, 10.0, 20.0, 30.0}) {
     for (int rep = 0; rep < 5; ++rep, ++i) {
-      const Eigen::Vector2d c(250 + U(rng) * 1950, 250 + U(rng) * 1550);
+      const Eigen::Vector2d drawn = cellalign::test::draw2(U, rng);
+      const Eigen::Vector2d c(250 + drawn.x() * 1950, 250 + drawn.y() * 1550);
       RenderScene scene = paper_hole_scene(220.0, tilt, 360 * U(rng), c, static_cast<std::uint64_t>(100 + i));
       scene.blur_sigma_px = 0.5 + 1.5 * U(rng);
       scene.noise_grey = 5.0 * U(rng);
@@ -228,7 +230,9 @@ TEST(Detection, HoleAccuracyWithPlaneNormal) {
       // The normal known to within 2 degrees.
       const Eigen::Vector3d n = plane_normal_in_camera(scene);
       const Eigen::Vector3d perp = n.unitOrthogonal();
-      const Eigen::Vector3d n2 = Eigen::AngleAxisd(deg_to_rad(2.0 * U(rng)), Eigen::AngleAxisd(2 * kPi * U(rng), n) * perp) * n;
+      const double azimuth = 2 * kPi * U(rng);  // drawn first: ordered_draws.hpp says why
+      const double tilt_deg = 2.0 * U(rng);
+      const Eigen::Vector3d n2 = Eigen::AngleAxisd(deg_to_rad(tilt_deg), Eigen::AngleAxisd(azimuth, n) * perp) * n;
       o.plane_normal_camera = n2;
       const DetectionReport r = detect_target(view_of(f.image), o);
       ASSERT_TRUE(r.ok()) << to_string(r.status) << ": " << r.reason << " tilt " << tilt;

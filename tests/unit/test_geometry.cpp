@@ -7,6 +7,7 @@
 #include <limits>
 #include <random>
 #include <vector>
+#include "ordered_draws.hpp"
 
 namespace cellalign {
 namespace {
@@ -82,7 +83,8 @@ TEST(Geometry, KukaRoundTripOutOfRangeAnglesGivesEquivalentWrappedAngles) {
   std::mt19937_64 rng(3);
   std::uniform_real_distribution<double> any(-1000.0, 1000.0);
   for (int i = 0; i < 2000; ++i) {
-    const Eigen::Matrix3d r = rotation_from_kuka_abc(any(rng), any(rng), any(rng));
+    const Eigen::Vector3d abc = cellalign::test::draw3(any, rng);
+    const Eigen::Matrix3d r = rotation_from_kuka_abc(abc.x(), abc.y(), abc.z());
     const Eigen::Vector3d abc = kuka_abc_from_rotation(r);
     EXPECT_GT(abc.x(), -180.0);
     EXPECT_LE(abc.x(), 180.0);
@@ -107,7 +109,9 @@ TEST(Geometry, KukaRoundTripNearAndAtGimbalLock) {
     for (const double offset : offsets) {
       for (int i = 0; i < 200; ++i) {
         const double b = sign * (90.0 - offset);
-        const Eigen::Matrix3d r = rotation_from_kuka_abc(ac(rng), b, ac(rng));
+        const double c_deg = ac(rng);  // c first: ordered_draws.hpp says why
+        const double a_deg = ac(rng);
+        const Eigen::Matrix3d r = rotation_from_kuka_abc(a_deg, b, c_deg);
         const Eigen::Vector3d abc = kuka_abc_from_rotation(r);
         EXPECT_LT(max_abs_diff(rotation_from_kuka_abc(abc.x(), abc.y(), abc.z()), r), 1e-12)
             << "b = " << sign << " * (90 - " << offset << ")";
@@ -185,7 +189,7 @@ TEST(Geometry, NearestRotationFixesReflection) {
   std::mt19937_64 rng(7);
   std::normal_distribution<double> n(0.0, 1.0);
   for (int i = 0; i < 500; ++i) {
-    const Eigen::Matrix3d r = so3_exp(Eigen::Vector3d(n(rng), n(rng), n(rng)));
+    const Eigen::Matrix3d r = so3_exp(cellalign::test::draw3(n, rng));
     // Reflection-contaminated: det < 0, the smallest singular direction reversed.
     const Eigen::Matrix3d m = r * Eigen::Vector3d(2.0, 1.0, -0.5).asDiagonal();
     ASSERT_LT(m.determinant(), 0.0);
@@ -208,7 +212,7 @@ TEST(Geometry, NearestRotationOfNoisyRotationIsCloseAndOptimal) {
   std::mt19937_64 rng(8);
   std::normal_distribution<double> n(0.0, 1.0);
   for (int i = 0; i < 200; ++i) {
-    const Eigen::Matrix3d r = so3_exp(Eigen::Vector3d(n(rng), n(rng), n(rng)));
+    const Eigen::Matrix3d r = so3_exp(cellalign::test::draw3(n, rng));
     EXPECT_LT(max_abs_diff(nearest_rotation(r), r), 1e-14);
     EXPECT_LT(max_abs_diff(nearest_rotation(3.0 * r), r), 1e-14);
     Eigen::Matrix3d noise;
@@ -219,7 +223,7 @@ TEST(Geometry, NearestRotationOfNoisyRotationIsCloseAndOptimal) {
     // No small rotation of the result is closer to m.
     const double d0 = (m - best).norm();
     for (int k = 0; k < 20; ++k) {
-      const Eigen::Matrix3d other = best * so3_exp(1e-4 * Eigen::Vector3d(n(rng), n(rng), n(rng)));
+      const Eigen::Matrix3d other = best * so3_exp(1e-4 * cellalign::test::draw3(n, rng));
       EXPECT_GE((m - other).norm(), d0 - 1e-15);
     }
   }
@@ -232,7 +236,7 @@ TEST(Geometry, So3ExpLogRoundTrip) {
                                    1e-3,   0.1,   1.0,   2.0,   3.0,     kPi - 1e-6, kPi - 1e-9};
   for (const double theta : angles) {
     for (int i = 0; i < 100; ++i) {
-      const Eigen::Vector3d axis = Eigen::Vector3d(n(rng), n(rng), n(rng)).normalized();
+      const Eigen::Vector3d axis = cellalign::test::draw3(n, rng).normalized();
       const Eigen::Vector3d w = theta * axis;
       const Eigen::Matrix3d r = so3_exp(w);
       EXPECT_LT(orthonormality_error(r), 4e-15);
@@ -252,7 +256,7 @@ TEST(Geometry, So3AtPi) {
   std::mt19937_64 rng(10);
   std::normal_distribution<double> n(0.0, 1.0);
   for (int i = 0; i < 100; ++i) {
-    const Eigen::Vector3d axis = Eigen::Vector3d(n(rng), n(rng), n(rng)).normalized();
+    const Eigen::Vector3d axis = cellalign::test::draw3(n, rng).normalized();
     const Eigen::Matrix3d r = so3_exp(kPi * axis);
     const Eigen::Vector3d back = so3_log(r);
     EXPECT_NEAR(back.norm(), kPi, 1e-12);

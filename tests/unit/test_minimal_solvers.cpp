@@ -30,7 +30,12 @@ Vector3d uniform_vector(std::mt19937_64& rng, const Vector3d& half_extent) {
 
 Eigen::Matrix3d random_rotation(std::mt19937_64& rng) {
   std::normal_distribution<double> normal(0.0, 1.0);
-  Eigen::Quaterniond q(normal(rng), normal(rng), normal(rng), normal(rng));
+  // z first: ordered_draws.hpp says why.
+  const double qz = normal(rng);
+  const double qy = normal(rng);
+  const double qx = normal(rng);
+  const double qw = normal(rng);
+  Eigen::Quaterniond q(qw, qx, qy, qz);
   q.normalize();
   return q.toRotationMatrix();
 }

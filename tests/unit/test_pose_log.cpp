@@ -21,8 +21,11 @@ PoseSample random_sample(std::mt19937_64& rng, HostTimeNs t, std::uint64_t seq) 
   PoseSample s;
   s.host_time_ns = t;
   s.sequence = seq;
-  s.position = Eigen::Vector3d(pos(rng), pos(rng), pos(rng));
-  s.orientation = Eigen::Quaterniond(rotation_from_kuka_abc(ang(rng), tilt(rng), ang(rng)));
+  s.position = cellalign::test::draw3(pos, rng);
+  const double c_deg = ang(rng);  // c first: ordered_draws.hpp says why
+  const double b_deg = tilt(rng);
+  const double a_deg = ang(rng);
+  s.orientation = Eigen::Quaterniond(rotation_from_kuka_abc(a_deg, b_deg, c_deg));
   return s;
 }
 

@@ -7,6 +7,7 @@
 #include <algorithm>
 #include <fstream>
 #include <random>
+#include "ordered_draws.hpp"
 
 using namespace cellalign;
 
@@ -228,7 +229,7 @@ TEST(Solver, ClearFailures) {
     SolveProblem p = solve_problem_from_session(make_cell(4, 9).session);
     std::mt19937 rng(3);
     std::uniform_real_distribution<double> u(100, 1900);
-    for (auto& o : p.observations) o.pixel = Eigen::Vector2d(u(rng), u(rng));
+    for (auto& o : p.observations) o.pixel = cellalign::test::draw2(u, rng);
     EXPECT_EQ(solve_workpiece_pose(p, {}).status, SolveStatus::no_consensus);
   }
   {
@@ -302,7 +303,7 @@ TEST(Solver, SurvivesHostileInput) {
     SolveProblem p = base;
     const int kind = t % 6;
     for (auto& o : p.observations) {
-      if (kind == 0) o.pixel = Eigen::Vector2d(3000 * u(rng), 3000 * u(rng));
+      if (kind == 0) o.pixel = 3000 * cellalign::test::draw2(u, rng);
       if (kind == 1) o.pixel.x() = extremes[rng() % 8];
       if (kind == 2) o.base_from_flange.translation().x() = extremes[rng() % 8];
       if (kind == 3) o.weight = std::abs(extremes[rng() % 8]);

@@ -14,6 +14,7 @@
 #include <optional>
 #include <random>
 #include <vector>
+#include "ordered_draws.hpp"
 
 using namespace cellalign;
 
@@ -84,12 +85,12 @@ TrueView guided_view(const Trial& t, std::size_t j) {
 // What the robot and the detector report for a true view: the simulator's noise model.
 SolveObservation reported(const TrueView& v, const NoiseModel& n, std::mt19937_64& rng) {
   std::normal_distribution<double> g(0.0, 1.0);
-  const Eigen::Vector3d w = n.robot_orientation_sigma_deg * 3.14159265358979323846 / 180.0 * Eigen::Vector3d(g(rng), g(rng), g(rng));
-  const Eigen::Vector3d d = n.robot_position_sigma_mm * Eigen::Vector3d(g(rng), g(rng), g(rng));
+  const Eigen::Vector3d w = n.robot_orientation_sigma_deg * 3.14159265358979323846 / 180.0 * cellalign::test::draw3(g, rng);
+  const Eigen::Vector3d d = n.robot_position_sigma_mm * cellalign::test::draw3(g, rng);
   SolveObservation o;
   o.point = v.point;
   o.base_from_flange = make_transform(v.base_from_flange.linear() * so3_exp(w), v.base_from_flange.translation() + d);
-  o.pixel = v.pixel + n.pixel_sigma_px * Eigen::Vector2d(g(rng), g(rng));
+  o.pixel = v.pixel + n.pixel_sigma_px * cellalign::test::draw2(g, rng);
   return o;
 }
 
