@@ -8,6 +8,7 @@
 
 #include "cellalign/geometry.hpp"
 #include "cellalign/pose_log.hpp"
+#include "../unit/ordered_draws.hpp"
 
 namespace {
 

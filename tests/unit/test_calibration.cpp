@@ -12,6 +12,7 @@
 #include <chrono>
 #include <cstdio>
 #include <random>
+#include "ordered_draws.hpp"
 
 namespace cellalign {
 namespace {

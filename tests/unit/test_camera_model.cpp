@@ -10,6 +10,7 @@
 #include <opencv2/core.hpp>
 #include <random>
 #include <vector>
+#include "ordered_draws.hpp"
 
 namespace cellalign {
 namespace {

@@ -17,6 +17,7 @@
 #include <cmath>
 #include <cstdio>
 #include <random>
+#include "ordered_draws.hpp"
 
 namespace cellalign {
 namespace {

@@ -10,6 +10,7 @@
 #include <string>
 
 #include "cellalign/geometry.hpp"
+#include "ordered_draws.hpp"
 
 namespace cellalign {
 namespace {
