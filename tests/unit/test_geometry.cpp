@@ -83,8 +83,8 @@ TEST(Geometry, KukaRoundTripOutOfRangeAnglesGivesEquivalentWrappedAngles) {
   std::mt19937_64 rng(3);
   std::uniform_real_distribution<double> any(-1000.0, 1000.0);
   for (int i = 0; i < 2000; ++i) {
-    const Eigen::Vector3d abc = cellalign::test::draw3(any, rng);
-    const Eigen::Matrix3d r = rotation_from_kuka_abc(abc.x(), abc.y(), abc.z());
+    const Eigen::Vector3d drawn = cellalign::test::draw3(any, rng);
+    const Eigen::Matrix3d r = rotation_from_kuka_abc(drawn.x(), drawn.y(), drawn.z());
     const Eigen::Vector3d abc = kuka_abc_from_rotation(r);
     EXPECT_GT(abc.x(), -180.0);
     EXPECT_LE(abc.x(), 180.0);
