@@ -82,14 +82,19 @@ class ControllerStorage : public ::testing::Test {
     std::this_thread::sleep_for(std::chrono::milliseconds(150));  // the stillness window fills
   }
   void TearDown() override {
-    stop_.store(true);
-    feeder_.join();
+    stop_feeder();
     fs::remove_all(dir_);
   }
 
-  std::unique_ptr<CellController> controller(JobStore& store) {
+  // The test thread becomes the pose store's one writer.
+  void stop_feeder() {
+    stop_.store(true);
+    if (feeder_.joinable()) feeder_.join();
+  }
+
+  std::unique_ptr<CellController> controller(JobStore& store, CameraPort* camera = nullptr) {
     ControllerPorts ports;
-    ports.camera = camera_.get();
+    ports.camera = camera != nullptr ? camera : camera_.get();
     ports.poses = &poses_;
     ports.pose_link_status = [] {
       PoseLinkStatus s;
@@ -269,6 +274,86 @@ TEST_F(ControllerStorage, CaptureCutsTheReportCropAndWritesItOffTheWorker) {
   ASSERT_EQ(again->restore().find("restore failed"), std::string::npos);
   ASSERT_EQ(run(*again, PlcCommandCode::capture, 1), ResultCode::ok);
   EXPECT_EQ(again->machine_snapshot().captures().back().frame_file, "frames/capture_002_p1.png");
+}
+
+// At its trigger this camera writes the robot's samples as a pose stream that paused delivers
+// them: after the last sample (at `last`), nothing for `gap`, then every 4 ms up to just after
+// the frame, which is taken 80 ms after `last`. The robot never moves.
+class PoseGapCamera final : public CameraPort {
+ public:
+  PoseGapCamera(GreyImage frame, PoseStore& poses, std::chrono::milliseconds gap)
+      : frame_(std::move(frame)), poses_(poses), gap_ns_(gap.count() * 1'000'000) {}
+  void set_last_sample(HostTimeNs last) { last_ = last; }
+  bool open() noexcept override { return true; }
+  void close() noexcept override {}
+  CaptureResult capture(std::chrono::milliseconds) noexcept override {
+    constexpr HostTimeNs kStep = 4'000'000;
+    const HostTimeNs t_frame = last_ + 80'000'000;
+    for (HostTimeNs t = last_ + std::max(kStep, gap_ns_); t <= t_frame + kStep; t += kStep) {
+      PoseSample s;
+      s.host_time_ns = t;
+      s.position = {1000, -1200, 1100};
+      s.sequence = ++sequence_;
+      poses_.push(s);
+    }
+    CaptureResult r;
+    r.status = CaptureStatus::ok;
+    r.frame.image = frame_;
+    r.frame.frame_id = 1;
+    r.frame.host_time_ns = t_frame;
+    return r;
+  }
+  CameraStatus status() const noexcept override {
+    CameraStatus st;
+    st.state = LinkState::up;
+    return st;
+  }
+
+ private:
+  GreyImage frame_;
+  PoseStore& poses_;
+  HostTimeNs last_ = 0;
+  HostTimeNs gap_ns_;
+  std::uint64_t sequence_ = 1'000'000;
+};
+
+// A gap in the pose stream inside the stillness window at the exposure is the pose link's
+// failure, POSE_STALE, and nothing is accepted; before, it was ROBOT_MOVING "0.000 mm". The same
+// capture with the stream whole is accepted, so the fake itself is not what refuses.
+TEST_F(ControllerStorage, PoseGapAtTheExposureIsPoseStaleNotRobotMoving) {
+  stop_feeder();
+  JobStore store(dir_ / "state", 2);
+  ASSERT_TRUE(store.open().ok());
+  ASSERT_GE(config_.robot.max_pose_gap_ms, 10.0);  // 4 ms samples either side of the frame
+  ASSERT_LE(config_.robot.stillness.window_ms, 60.0);  // the window at the frame holds the 60 ms gap
+  struct Case {
+    std::chrono::milliseconds gap;
+    ResultCode expected;
+    std::size_t images;
+  };
+  for (const Case& k : {Case{std::chrono::milliseconds(60), ResultCode::pose_stale, 0},
+                        Case{std::chrono::milliseconds(0), ResultCode::ok, 1}}) {
+    SCOPED_TRACE("gap " + std::to_string(k.gap.count()) + " ms");
+    PoseGapCamera camera(frame_, poses_, k.gap);
+    auto c = controller(store, &camera);
+    ASSERT_EQ(run(*c, PlcCommandCode::new_job, 0, 1), ResultCode::ok);
+    poses_.clear();
+    // A still robot over the last 300 ms, and 20 ms ahead (the check before the trigger then
+    // finds it fresh even if this thread is descheduled a while).
+    const HostTimeNs last = monotonic_now_ns() + 20'000'000;
+    std::uint64_t sequence = 0;
+    for (HostTimeNs t = last - 300'000'000; t <= last; t += 4'000'000) {
+      PoseSample s;
+      s.host_time_ns = t;
+      s.position = {1000, -1200, 1100};
+      s.sequence = ++sequence;
+      poses_.push(s);
+    }
+    camera.set_last_sample(last);
+    EXPECT_EQ(run(*c, PlcCommandCode::capture, 1), k.expected);
+    EXPECT_EQ(c->machine_snapshot().captures().size(), k.images);
+    ASSERT_TRUE(c->wait_background_idle(std::chrono::seconds(30)));
+  }
 }
 
 TEST_F(ControllerStorage, UnusableStateDirectoryRefusesNewJobs) {

@@ -417,6 +417,11 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
     now = clock_.now();
     still = poses.stillness(now, rc.stillness);
   }
+  // A window the samples do not cover (a gap of more than 50 ms, or too short a history) says
+  // nothing about motion: the pose link is what failed, so POSE_STALE, not ROBOT_MOVING with
+  // 0.000 mm (seen in a loaded run: the robot simulator paused and the refusal read "moved").
+  if (!still.still && !still.enough_history)
+    return refuse(ResultCode::pose_stale, "the pose stream does not cover the stillness window (a gap or too short a history)");
   if (!still.still)
   {
     char why[160];
@@ -456,6 +461,8 @@ ResultCode CellController::do_capture(const Pending& p, std::string& detail) {
   if (pq.status != PoseQueryStatus::ok)
     return refuse(ResultCode::pose_stale, std::string("no pose at the frame's time: ") + to_string(pq.status));
   const StillnessReport still_at_frame = poses.stillness(std::max(t_frame, now), rc.stillness);
+  if (!still_at_frame.enough_history)
+    return refuse(ResultCode::pose_stale, "the pose stream has a gap in the stillness window at the exposure");
   if (!still_at_frame.still) {
     char why[160];
     std::snprintf(why, sizeof why, "robot moved during the exposure: %.3f mm / %.4f deg", still_at_frame.translation_mm,
