@@ -5,9 +5,27 @@
 
 #include <atomic>
 #include <cstdint>
+#include <utility>
 #include <vector>
 
 namespace cellalign::testing {
+
+// A frame as a healthy camera link delivers it.
+inline CaptureResult frame_captured(GreyImage image, std::uint64_t frame_id, HostTimeNs host_time_ns) {
+  CaptureResult r;
+  r.status = CaptureStatus::ok;
+  r.frame.image = std::move(image);
+  r.frame.frame_id = frame_id;
+  r.frame.host_time_ns = host_time_ns;
+  return r;
+}
+
+// The status of a camera link that is up.
+inline CameraStatus camera_link_up() noexcept {
+  CameraStatus s;
+  s.state = LinkState::up;
+  return s;
+}
 
 // Serves the frame last selected (the first until then), stamped with the time of the trigger.
 class SelectedFrameCamera final : public CameraPort {
@@ -17,18 +35,9 @@ class SelectedFrameCamera final : public CameraPort {
   bool open() noexcept override { return true; }
   void close() noexcept override {}
   CaptureResult capture(std::chrono::milliseconds) noexcept override {
-    CaptureResult r;
-    r.status = CaptureStatus::ok;
-    r.frame.image = frames_[selected_.load() % frames_.size()];
-    r.frame.frame_id = ++id_;
-    r.frame.host_time_ns = daemon::monotonic_now_ns();
-    return r;
+    return frame_captured(frames_[selected_.load() % frames_.size()], ++id_, daemon::monotonic_now_ns());
   }
-  CameraStatus status() const noexcept override {
-    CameraStatus s;
-    s.state = LinkState::up;
-    return s;
-  }
+  CameraStatus status() const noexcept override { return camera_link_up(); }
 
  private:
   std::vector<GreyImage> frames_;

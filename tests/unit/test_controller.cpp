@@ -296,18 +296,9 @@ class PoseGapCamera final : public CameraPort {
       s.sequence = ++sequence_;
       poses_.push(s);
     }
-    CaptureResult r;
-    r.status = CaptureStatus::ok;
-    r.frame.image = frame_;
-    r.frame.frame_id = 1;
-    r.frame.host_time_ns = t_frame;
-    return r;
+    return cellalign::testing::frame_captured(frame_, 1, t_frame);
   }
-  CameraStatus status() const noexcept override {
-    CameraStatus st;
-    st.state = LinkState::up;
-    return st;
-  }
+  CameraStatus status() const noexcept override { return cellalign::testing::camera_link_up(); }
 
  private:
   GreyImage frame_;
